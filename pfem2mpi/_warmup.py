@@ -1,0 +1,28 @@
+"""Call every numba kernel once on a two-triangle mesh so that it is compiled (or loaded from
+numba's on-disk cache) before any timing starts."""
+import numpy as np
+from mpi4py import MPI
+
+
+def run():
+    from . import particles as P
+    from .mesh import GlobalMesh, Mesh, geometry, split
+    from .projection import NMOM, fit, moments
+
+    gm = GlobalMesh(points=np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]),
+                    cells=np.array([[0, 1, 2], [0, 2, 3]]), bedges=np.array([[0, 1], [1, 2], [2, 3], [3, 0]]),
+                    btag=np.array([0, 0, 0, 1]), names=["wall", "open"])
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    V = np.ones((4, 2))
+    parts = P.initial_particles(m, 2, V)
+    P.substeps(parts.x, parts.cell, V, 0.1, 0.25, 10, m.points, m.cells, m.bary, m.h, parts.nsub,
+               parts.dts)
+    kind = np.where(m.edge_bnd >= 0, m.edge_bnd, -1)
+    P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, V, m.points,
+             m.cells, m.bary, m.nbr, kind, m.n_own_cells)
+    out = np.empty_like(parts.v)
+    P.interpolate(V, parts.x, parts.cell, m.cells, m.bary, out)
+    P.subelement(parts.x, parts.cell, m.bary)
+    mom = np.zeros((4, NMOM))
+    moments(parts.x, parts.v - out, parts.cell, m.cells, m.bary, m.points, mom)
+    fit(mom[:2], V[:2], out[:2], 1e-3)

@@ -1,0 +1,105 @@
+"""Boundary conditions keyed by gmsh physical name, evaluated on the local nodes.
+
+- `velocity = [vx, vy]`: Dirichlet velocity (wall, lid, inflow); particles that reach such a
+  boundary are held inside the domain.
+- `pressure = p`: open boundary with Dirichlet pressure (outlet); particles that cross it leave
+  and are counted as outflow.
+
+A node on several velocity boundaries takes the value of the one listed last in the case file.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import evaluate
+from .mesh import OPEN, WALL
+from .parallel import RunError
+
+
+@dataclass
+class BoundaryConditions:
+    vel_nodes: np.ndarray     # local nodes with Dirichlet velocity
+    vel_expr: list            # per entry of vel_nodes: index into exprs
+    exprs: list               # [(vx, vy)]
+    p_nodes: np.ndarray       # local nodes with Dirichlet pressure
+    p_expr: list              # [(name, expr, nodes)]
+    edge_kind: np.ndarray     # (ncl, 3) WALL / OPEN for boundary edges (-1 interior)
+    pinned: bool              # no pressure boundary: one node's pressure fixed to 0
+
+    def velocity(self, mesh, t):
+        """(len(vel_nodes), 2) Dirichlet velocity at time t."""
+        x, y = mesh.points[self.vel_nodes].T
+        out = np.zeros((len(self.vel_nodes), 2))
+        for k, (ex, ey) in enumerate(self.exprs):
+            sel = self.vel_expr == k
+            out[sel, 0] = evaluate(ex, x[sel], y[sel], t)
+            out[sel, 1] = evaluate(ey, x[sel], y[sel], t)
+        return out
+
+    def pressure(self, mesh, t):
+        x, y = mesh.points[self.p_nodes].T
+        out = np.zeros(len(self.p_nodes))
+        for expr, sel in self.p_expr:
+            out[sel] = evaluate(expr, x[sel], y[sel], t)
+        return out
+
+    def vel_dof_mask(self, n_local_nodes):
+        mask = np.zeros(2 * n_local_nodes, dtype=bool)
+        mask[2 * self.vel_nodes] = mask[2 * self.vel_nodes + 1] = True
+        return mask
+
+    def p_mask(self, n_local_nodes):
+        mask = np.zeros(n_local_nodes, dtype=bool)
+        mask[self.p_nodes] = True
+        return mask
+
+
+def setup(mesh, case):
+    """Match the case's boundaries with the mesh's physical names and build the node sets."""
+    names = mesh.names
+    given = case["boundary"]
+    missing = [n for n in given if n not in names]
+    if missing:
+        raise RunError(f"boundary {missing} named in the case is not a physical group of the mesh; "
+                       f"the mesh has {names}")
+    unset = [n for n in names if n not in given]
+    if unset:
+        raise RunError(f"mesh boundary {unset} has no condition in the case; "
+                       f"add [boundary.{unset[0]}] with velocity or pressure")
+
+    nl = len(mesh.points)
+    which = np.full(nl, -1, dtype=np.int64)
+    exprs = []
+    for name, bc in given.items():
+        if "velocity" in bc:
+            exprs.append(tuple(bc["velocity"]))
+            which[mesh.boundary_nodes(name)] = len(exprs) - 1
+    vel_nodes = np.flatnonzero(which >= 0)
+
+    p_nodes_all, p_expr = [], []
+    for name, bc in given.items():
+        if "pressure" in bc:
+            p_nodes_all.append(mesh.boundary_nodes(name))
+    p_nodes = np.unique(np.concatenate(p_nodes_all)) if p_nodes_all else np.zeros(0, dtype=np.int64)
+    for name, bc in given.items():
+        if "pressure" in bc:
+            p_expr.append((bc["pressure"], np.isin(p_nodes, mesh.boundary_nodes(name))))
+
+    # with no pressure boundary anywhere the pressure is fixed at the node with PETSc number 0
+    has_p = mesh.comm.allreduce(len(p_nodes) > 0, op=_lor())
+    pinned = not has_p
+    if pinned:
+        zero = np.flatnonzero(mesh.node_gid == 0)
+        p_nodes = zero.astype(np.int64)
+        p_expr = [(0.0, np.ones(len(zero), dtype=bool))]
+
+    kind = np.full(mesh.edge_bnd.shape, -1, dtype=np.int64)
+    for b, name in enumerate(names):
+        sel = mesh.edge_bnd == b
+        kind[sel] = OPEN if "velocity" not in given[name] else WALL
+    return BoundaryConditions(vel_nodes, which[vel_nodes], exprs, p_nodes, p_expr, kind, pinned)
+
+
+def _lor():
+    from mpi4py import MPI
+    return MPI.LOR

@@ -1,0 +1,41 @@
+"""Command line: `python -m pfem2mpi CASE.toml [--out DIR] [--set section.key=value ...]`."""
+import argparse
+import os
+import sys
+
+
+def parser():
+    p = argparse.ArgumentParser(prog="python -m pfem2mpi",
+                                description="Fixed-mesh PFEM-2 incompressible flow solver (MPI).")
+    p.add_argument("case", help="case file (TOML)")
+    p.add_argument("--out", help="run directory (default results/<case name>)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a case key, e.g. --set time.dt=0.005 (repeatable)")
+    p.add_argument("--steps", type=int, default=None, help="stop after this many steps")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def main(argv=None):
+    args, petsc_args = parser().parse_known_args(argv)
+    # PETSc options (-vel_pc_type ..., -log_view) go to PETSc
+    import petsc4py
+    petsc4py.init([sys.argv[0]] + petsc_args)
+    from mpi4py import MPI
+
+    from .config import CaseError, load_case
+    from .parallel import RunError, abort_on_exception, on_root
+
+    comm = MPI.COMM_WORLD
+    abort_on_exception(comm)
+    try:
+        case = on_root(comm, load_case, args.case, args.set)
+        case = comm.bcast(case, root=0)
+        out = args.out or os.path.join("results", case["name"])
+        from .run import run
+        run(comm, case, out, max_steps=args.steps, quiet=args.quiet)
+    except (RunError, CaseError) as e:
+        if comm.rank == 0:
+            print(f"pfem2mpi: error: {e}", file=sys.stderr, flush=True)
+        return 2
+    return 0

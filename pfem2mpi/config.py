@@ -1,0 +1,267 @@
+"""Case files: TOML read, defaults filled in, every key checked, command-line overrides applied.
+
+A case is a plain nested dict after `load_case`; the schema below is the one place that says
+which keys exist, their type and their default.  Unknown keys are errors, so a typo never
+silently falls back to a default.
+"""
+import copy
+import math
+import os
+import tomllib
+
+import numpy as np
+
+
+class CaseError(ValueError):
+    """A problem with the case file: the message names the file, key and value."""
+
+
+REQUIRED = object()
+
+# section -> key -> (type, default).  `dict` values are free-form tables checked elsewhere.
+SCHEMA = {
+    "mesh": {
+        "file": (str, None),        # a gmsh .msh (2.2 or 4.1) or .geo file, relative to the case
+        "generator": (str, None),   # or a built-in generator (pfem2mpi.geometry)
+        "params": (dict, {}),       # its parameters
+        "size_factor": (float, 1.0),  # gmsh Mesh.MeshSizeFactor for .geo files
+    },
+    "fluid": {
+        "density": (float, REQUIRED),
+        "viscosity": (float, REQUIRED),   # dynamic viscosity mu
+    },
+    "time": {
+        "dt": (float, REQUIRED),
+        "end": (float, REQUIRED),
+        "max_steps": (int, 0),            # 0: no limit
+    },
+    "particles": {
+        "min_per_subelement": (int, 1),
+        "max_per_subelement": (int, 3),
+        "initial_per_subelement": (int, 2),
+        "substep_courant": (float, 0.25),   # sub-step length as a fraction of the cell size
+        "max_substeps": (int, 50),
+    },
+    "solver": {
+        "theta": (float, 0.5),    # implicit fraction of the viscous and pressure increments (paper: dt/2)
+        "petsc_options": (dict, {}),
+    },
+    "initial": {
+        "velocity": (list, ["0", "0"]),
+    },
+    "forces": {
+        "boundaries": (list, []),
+        "reference_velocity": (float, 1.0),
+        "reference_length": (float, 1.0),
+        "average_from": (float, 0.0),     # start of the averaging window (time)
+    },
+    "output": {
+        "progress_every": (int, 10),
+        "plot": (bool, True),
+    },
+    "reference": {},  # free: published values, numbers or [low, high]
+}
+BOUNDARY_KEYS = {"velocity": list, "pressure": (float, str)}
+EXPR_NAMES = {"x", "y", "t", "pi", "sin", "cos", "tan", "exp", "sqrt", "tanh", "abs", "minimum",
+              "maximum", "where", "log"}
+
+
+def parse_override(text):
+    """'time.dt=0.005' -> (['time', 'dt'], 0.005); the value is read as TOML, else as a string."""
+    if "=" not in text:
+        raise CaseError(f"--set expects section.key=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def apply_overrides(raw, overrides):
+    for path, value in overrides:
+        node = raw
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise CaseError(f"--set {'.'.join(path)}: {k} is not a section")
+        node[path[-1]] = value
+    return raw
+
+
+def _typed(value, typ, where):
+    if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if typ is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if typ in (str, bool, list, dict) and isinstance(value, typ):
+        return value
+    raise CaseError(f"{where} = {value!r}: expected {typ.__name__}")
+
+
+def check_expression(expr, where):
+    """Parse a velocity/pressure expression in x, y, t; raise CaseError if it does not parse."""
+    if isinstance(expr, (int, float)) and not isinstance(expr, bool):
+        return
+    if not isinstance(expr, str):
+        raise CaseError(f"{where} = {expr!r}: expected a number or an expression in x, y, t")
+    try:
+        code = compile(expr, where, "eval")
+    except SyntaxError as e:
+        raise CaseError(f"{where} = {expr!r}: does not parse ({e.msg})") from None
+    unknown = set(code.co_names) - EXPR_NAMES
+    if unknown:
+        raise CaseError(f"{where} = {expr!r}: unknown name(s) {sorted(unknown)}; "
+                        f"allowed: {sorted(EXPR_NAMES)}")
+
+
+_NS = {"pi": math.pi, "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "sqrt": np.sqrt,
+       "tanh": np.tanh, "abs": np.abs, "minimum": np.minimum, "maximum": np.maximum,
+       "where": np.where, "log": np.log}
+
+
+def evaluate(expr, x, y, t):
+    """Evaluate a number or expression on arrays x, y at time t (broadcast to x's shape)."""
+    if isinstance(expr, (int, float)):
+        return np.full(np.shape(x), float(expr))
+    val = eval(compile(expr, "<expr>", "eval"), {"__builtins__": {}}, dict(_NS, x=x, y=y, t=t))
+    return np.broadcast_to(np.asarray(val, dtype=float), np.shape(x)).copy()
+
+
+def validate(raw, source="<case>"):
+    """Fill defaults and check every key; returns a new dict. Raises CaseError."""
+    case = {}
+    unknown = set(raw) - set(SCHEMA) - {"boundary", "name"}
+    if unknown:
+        raise CaseError(f"{source}: unknown section(s) {sorted(unknown)}; "
+                        f"valid: {sorted(list(SCHEMA) + ['boundary', 'name'])}")
+    for sec, keys in SCHEMA.items():
+        given = raw.get(sec, {})
+        if not isinstance(given, dict):
+            raise CaseError(f"{source}: [{sec}] must be a table")
+        if sec == "reference":
+            case[sec] = copy.deepcopy(given)
+            continue
+        bad = set(given) - set(keys)
+        if bad:
+            raise CaseError(f"{source}: unknown key(s) {sorted(f'{sec}.{k}' for k in bad)}; "
+                            f"valid in [{sec}]: {sorted(keys)}")
+        out = {}
+        for k, (typ, default) in keys.items():
+            if k in given:
+                out[k] = _typed(given[k], typ, f"{source}: {sec}.{k}")
+            elif default is REQUIRED:
+                raise CaseError(f"{source}: missing required key {sec}.{k}")
+            else:
+                out[k] = copy.deepcopy(default)
+        case[sec] = out
+    case["name"] = raw.get("name", os.path.splitext(os.path.basename(source))[0])
+
+    for k in ("density", "viscosity"):
+        if not case["fluid"][k] > 0:
+            raise CaseError(f"{source}: fluid.{k} = {case['fluid'][k]}: must be positive")
+    t = case["time"]
+    if not t["dt"] > 0:
+        raise CaseError(f"{source}: time.dt = {t['dt']}: must be positive")
+    if not t["end"] > 0:
+        raise CaseError(f"{source}: time.end = {t['end']}: must be positive")
+    p = case["particles"]
+    if not 1 <= p["min_per_subelement"] <= p["max_per_subelement"] <= 3:
+        raise CaseError(f"{source}: particles per sub-element must satisfy 1 <= min <= max <= 3, got "
+                        f"min_per_subelement = {p['min_per_subelement']}, "
+                        f"max_per_subelement = {p['max_per_subelement']}")
+    if not p["min_per_subelement"] <= p["initial_per_subelement"] <= p["max_per_subelement"]:
+        raise CaseError(f"{source}: particles.initial_per_subelement = {p['initial_per_subelement']}"
+                        f" must lie between min and max per sub-element")
+    if not 0 < p["substep_courant"] <= 1:
+        raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
+    if not 0 < case["solver"]["theta"] <= 1:
+        raise CaseError(f"{source}: solver.theta = {case['solver']['theta']}: must be in (0, 1]")
+    m = case["mesh"]
+    if (m["file"] is None) == (m["generator"] is None):
+        raise CaseError(f"{source}: [mesh] needs exactly one of 'file' or 'generator'")
+    iv = case["initial"]["velocity"]
+    if len(iv) != 2:
+        raise CaseError(f"{source}: initial.velocity must have 2 components")
+    for i, e in enumerate(iv):
+        check_expression(e, f"{source}: initial.velocity[{i}]")
+
+    bcs = raw.get("boundary", {})
+    if not isinstance(bcs, dict) or not bcs:
+        raise CaseError(f"{source}: no [boundary.<name>] sections: every mesh boundary needs a condition")
+    case["boundary"] = {}
+    for name, bc in bcs.items():
+        where = f"{source}: boundary.{name}"
+        if not isinstance(bc, dict):
+            raise CaseError(f"{where} must be a table")
+        bad = set(bc) - set(BOUNDARY_KEYS)
+        if bad:
+            raise CaseError(f"{where}: unknown key(s) {sorted(bad)}; valid: {sorted(BOUNDARY_KEYS)}")
+        if not bc:
+            raise CaseError(f"{where}: give 'velocity' (wall or inflow) or 'pressure' (open boundary)")
+        out = {}
+        if "velocity" in bc:
+            vel = bc["velocity"]
+            if not isinstance(vel, list) or len(vel) != 2:
+                raise CaseError(f"{where}.velocity = {vel!r}: expected two components [vx, vy]")
+            for i, e in enumerate(vel):
+                check_expression(e, f"{where}.velocity[{i}]")
+            out["velocity"] = list(vel)
+        if "pressure" in bc:
+            check_expression(bc["pressure"], f"{where}.pressure")
+            out["pressure"] = bc["pressure"]
+        case["boundary"][name] = out
+    for b in case["forces"]["boundaries"]:
+        if b not in case["boundary"]:
+            raise CaseError(f"{source}: forces.boundaries names {b!r}, which has no [boundary.{b}]")
+    for k in ("reference_velocity", "reference_length"):
+        if not case["forces"][k] > 0:
+            raise CaseError(f"{source}: forces.{k} must be positive")
+    return case
+
+
+def load_case(path, overrides=()):
+    """Read, override and validate a case file.  Mesh paths are made absolute."""
+    if not os.path.isfile(path):
+        raise CaseError(f"case file {path!r} does not exist")
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise CaseError(f"{path}: malformed TOML: {e}") from None
+    except OSError as e:
+        raise CaseError(f"{path}: cannot be read: {e}") from None
+    raw = apply_overrides(raw, [parse_override(o) for o in overrides])
+    case = validate(raw, path)
+    if case["mesh"]["file"] is not None:
+        case["mesh"]["file"] = os.path.abspath(os.path.join(os.path.dirname(path), case["mesh"]["file"]))
+    return case
+
+
+def to_toml(case):
+    """Write a resolved case back as TOML (for the run directory)."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + "}"
+        raise TypeError(v)
+
+    lines = [f"name = {val(case['name'])}", ""]
+    for sec, body in case.items():
+        if sec in ("name", "boundary"):
+            continue
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {val(v)}" for k, v in body.items() if v is not None]
+        lines.append("")
+    for name, bc in case["boundary"].items():
+        lines.append(f"[boundary.{name}]")
+        lines += [f"{k} = {val(v)}" for k, v in bc.items()]
+        lines.append("")
+    return "\n".join(lines)

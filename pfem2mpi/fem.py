@@ -1,0 +1,140 @@
+"""P1 triangle element matrices and their assembly into preallocated PETSc matrices.
+
+Element matrices are computed for all local cells at once as (ncells, rows, cols) arrays.
+Velocity degrees of freedom are interleaved: dof 2*i + a is component a of node i.
+
+Each rank assembles only the rows it owns, from its local cells (owned and ghost): every cell
+touching an owned node is local (see mesh.py), so no entries travel between ranks and the
+exact non-zero pattern is known before the PETSc matrix is created.
+"""
+import numpy as np
+import scipy.sparse as sp
+from petsc4py import PETSc
+
+
+# ---------------------------------------------------------------------------- element matrices
+def element_mass(area):
+    """Consistent mass: int N_i N_j = A/12 (1 + delta_ij)."""
+    return area[:, None, None] / 12.0 * (np.ones((3, 3)) + np.eye(3))
+
+
+def element_lumped_mass(area):
+    """Row-sum lumped mass: A/3 per vertex."""
+    return np.repeat(area[:, None] / 3.0, 3, axis=1)
+
+
+def element_laplace(area, grad):
+    """int grad N_i . grad N_j."""
+    return area[:, None, None] * np.einsum("cia,cja->cij", grad, grad)
+
+
+def element_viscous(area, grad, mu):
+    """Symmetric-gradient viscous matrix int mu grad(v) : (grad u + grad u^T), 6x6.
+
+    Entry ((i,a),(j,b)) = mu A [delta_ab grad N_i . grad N_j + dN_i/dx_b dN_j/dx_a].
+    """
+    nc = len(area)
+    lap = np.einsum("cia,cja->cij", grad, grad)
+    k = np.zeros((nc, 3, 2, 3, 2))
+    for a in range(2):
+        k[:, :, a, :, a] += lap
+    k += np.einsum("cib,cja->ciajb", grad, grad)
+    return (mu * area)[:, None, None] * k.reshape(nc, 6, 6)
+
+
+def element_gradient(area, grad):
+    """G: ((i,a), j) = int N_i dN_j/dx_a = A/3 dN_j/dx_a   (6x3; G p is the nodal force of grad p)."""
+    nc = len(area)
+    g = np.broadcast_to((area[:, None, None] / 3.0 * grad.transpose(0, 2, 1))[:, None], (nc, 3, 2, 3))
+    return g.reshape(nc, 6, 3).copy()
+
+
+def element_divergence(area, grad):
+    """C: (q, (j,b)) = int N_q dN_j/dx_b = A/3 dN_j/dx_b   (3x6; C u is the weak divergence)."""
+    nc = len(area)
+    d = (area[:, None] / 3.0)[:, :, None] * grad.reshape(nc, 1, 6)
+    return np.broadcast_to(d, (nc, 3, 6)).copy()
+
+
+def element_stab_projection(area, grad, tau):
+    """int tau dN_q/dx_b N_j  ((q, (j,b)), 3x6): tests a nodal vector field Pi with grad q."""
+    nc = len(area)
+    s = (tau * area / 3.0)[:, None, None, None] * grad[:, :, None, :]   # (c, q, j, b)
+    return np.broadcast_to(s, (nc, 3, 3, 2)).reshape(nc, 3, 6).copy()
+
+
+def stabilisation_tau(h, nu, dt):
+    """Pressure-stabilisation time scale tau = (1/dt + 4 nu / h^2)^-1, constant in time.
+
+    No convective part: the particles carry convection (as in Kratos' PFEM2 application).
+    """
+    return 1.0 / (1.0 / dt + 4.0 * nu / h ** 2)
+
+
+# ---------------------------------------------------------------------------------- assembly
+def local_dofs(cells, bs):
+    """(ncells, 3*bs) local dof indices of each cell."""
+    return (cells[:, :, None] * bs + np.arange(bs)).reshape(len(cells), -1)
+
+
+class Triplets:
+    """The owned-row entries of an assembled operator, in local row / local column dof numbers."""
+
+    def __init__(self, mesh, emat, rbs, cbs):
+        r = local_dofs(mesh.cells, rbs)
+        c = local_dofs(mesh.cells, cbs)
+        R = np.broadcast_to(r[:, :, None], emat.shape).ravel()
+        C = np.broadcast_to(c[:, None, :], emat.shape).ravel()
+        keep = R < mesh.n_own_nodes * rbs
+        self.mesh, self.rbs, self.cbs = mesh, rbs, cbs
+        self.rows, self.cols, self.vals = R[keep], C[keep], emat.ravel()[keep]
+
+    def subset(self, mask):
+        t = object.__new__(Triplets)
+        t.mesh, t.rbs, t.cbs = self.mesh, self.rbs, self.cbs
+        t.rows, t.cols, t.vals = self.rows[mask], self.cols[mask], self.vals[mask]
+        return t
+
+    def eliminate(self, fixed_rows, fixed_cols):
+        """Split for Dirichlet conditions given as boolean masks over local dofs.
+
+        Returns (A, lift): A has the fixed rows and columns removed and 1 on their diagonal;
+        lift holds the free-row, fixed-column entries, so that A x = b - lift x_fixed.
+        """
+        fr, fc = fixed_rows[self.rows], fixed_cols[self.cols]
+        a = self.subset(~fr & ~fc)
+        n_own = self.mesh.n_own_nodes * self.rbs
+        diag = np.flatnonzero(fixed_rows[:n_own])
+        a.rows = np.concatenate([a.rows, diag])
+        a.cols = np.concatenate([a.cols, diag])
+        a.vals = np.concatenate([a.vals, np.ones(len(diag))])
+        return a, self.subset(~fr & fc)
+
+    def petsc(self, comm):
+        """A preallocated, assembled PETSc AIJ matrix in the global (PETSc) numbering."""
+        m = self.mesh
+        gcol = (m.node_gid[:, None] * self.cbs + np.arange(self.cbs)).ravel()
+        nr, nc = m.n_own_nodes * self.rbs, m.n_own_nodes * self.cbs
+        csr = sp.csr_matrix((self.vals, (self.rows, gcol[self.cols])),
+                            shape=(nr, m.n_nodes * self.cbs))
+        csr.sum_duplicates()
+        csr.sort_indices()
+        A = PETSc.Mat().createAIJ(size=((nr, m.n_nodes * self.rbs), (nc, m.n_nodes * self.cbs)),
+                                  csr=(csr.indptr.astype(PETSc.IntType),
+                                       csr.indices.astype(PETSc.IntType), csr.data), comm=comm)
+        A.assemble()
+        return A
+
+
+def lu_solver(comm, A, prefix):
+    """A KSP that factorises A once (MUMPS LU by default); `-<prefix>...` options override."""
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("lu")
+    pc.setFactorSolverType("mumps")
+    ksp.setFromOptions()
+    ksp.setUp()
+    return ksp

@@ -1,0 +1,293 @@
+"""Gmsh mesh generators for the pfem2mpi test cases.
+
+Every generator builds a 2D domain with the OpenCASCADE kernel, names its
+boundaries with 1D physical groups and the domain with the 2D physical group
+"fluid", meshes it with linear triangles (sizes set by gmsh size fields only)
+and writes an ASCII gmsh .msh file, format 4.1.
+
+    generate("dfg", {"size": 0.02}, "dfg.msh")
+
+Kinds (see each function's docstring for geometry, boundary names, params):
+"dfg", "cavity", "cylinder_box", "naca0012".
+
+Written for the gmsh 4.8 Python API (Debian). If gmsh is already initialized
+by the caller, the generator uses that session (and its global options are
+changed by the ones set here); otherwise it initializes and finalizes gmsh.
+"""
+
+import contextlib
+import math
+import os
+
+import gmsh
+
+# --------------------------------------------------------------------------
+# helpers
+
+
+def _params(kind, params, **defaults):
+    """Defaults updated with `params`; ValueError on an unknown key or a
+    non-positive size."""
+    params = dict(params or {})
+    for key in params:
+        if key not in defaults:
+            raise ValueError(
+                f"unknown parameter {key!r} for mesh kind {kind!r}; "
+                f"valid parameters: {', '.join(defaults)}")
+    p = {**defaults, **params}
+    for key, value in params.items():
+        if key.endswith("size") and value is not None and not value > 0:
+            raise ValueError(f"{kind}: parameter {key!r} must be > 0, got {value!r}")
+    return p
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence C-level stderr (gmsh prints errors there directly)."""
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _gmsh_initialized():
+    """gmsh 4.8 has no gmsh.isInitialized(): before the first initialize()
+    API calls print an error and return empty values, after finalize() they
+    raise. An initialized gmsh always has at least one model."""
+    try:
+        with _quiet_stderr():
+            return len(gmsh.model.list()) > 0
+    except Exception:
+        return False
+
+
+@contextlib.contextmanager
+def _new_model(name):
+    """A fresh gmsh model; initialize/finalize gmsh only if needed."""
+    own = not _gmsh_initialized()
+    if own:
+        gmsh.initialize(readConfigFiles=False)  # no user gmshrc: deterministic
+        gmsh.option.setNumber("General.Terminal", 0)
+    gmsh.model.add(name)
+    try:
+        yield
+    finally:
+        if own:
+            gmsh.finalize()
+        else:
+            gmsh.model.remove()
+
+
+def _rectangle(x0, y0, x1, y1):
+    """Four OCC lines around [x0,x1]x[y0,y1]; returns (curve loop tag,
+    dict side -> line tag) with sides "bottom", "right", "top", "left"."""
+    occ = gmsh.model.occ
+    p = [occ.addPoint(x0, y0, 0), occ.addPoint(x1, y0, 0),
+         occ.addPoint(x1, y1, 0), occ.addPoint(x0, y1, 0)]
+    sides = {name: occ.addLine(p[i], p[(i + 1) % 4])
+             for i, name in enumerate(["bottom", "right", "top", "left"])}
+    return occ.addCurveLoop(list(sides.values())), sides
+
+
+def _distance_threshold(curves, size_min, size_max, dist_min, dist_max):
+    """Size field: size_min within dist_min of `curves`, growing linearly to
+    size_max at dist_max and beyond. Returns the field tag."""
+    f = gmsh.model.mesh.field
+    dist = f.add("Distance")
+    f.setNumbers(dist, "CurvesList", curves)
+    f.setNumber(dist, "NumPointsPerCurve", 200)  # called "Sampling" in gmsh >= 4.9
+    thr = f.add("Threshold")
+    f.setNumber(thr, "InField", dist)
+    f.setNumber(thr, "SizeMin", size_min)
+    f.setNumber(thr, "SizeMax", size_max)
+    f.setNumber(thr, "DistMin", dist_min)
+    f.setNumber(thr, "DistMax", dist_max)
+    return thr
+
+
+def _box(xmin, xmax, ymin, ymax, size_in, size_out, thickness):
+    """Size field: size_in inside the box, size_out farther than `thickness`
+    outside it, linear in between. Returns the field tag."""
+    f = gmsh.model.mesh.field
+    box = f.add("Box")
+    for key, value in [("XMin", xmin), ("XMax", xmax), ("YMin", ymin),
+                       ("YMax", ymax), ("VIn", size_in), ("VOut", size_out),
+                       ("Thickness", thickness)]:
+        f.setNumber(box, key, value)
+    return box
+
+
+def _mesh_and_write(surface, groups, fields, path):
+    """Name the physical groups (groups: name -> curve tags, plus `surface`
+    as "fluid"), mesh with the minimum of `fields` as the only size source,
+    and write `path` atomically as msh 4.1 ASCII."""
+    model = gmsh.model
+    model.occ.synchronize()
+    for name, curves in groups.items():
+        model.setPhysicalName(1, model.addPhysicalGroup(1, curves), name)
+    model.setPhysicalName(2, model.addPhysicalGroup(2, [surface]), "fluid")
+
+    f = model.mesh.field
+    size = f.add("Min")
+    f.setNumbers(size, "FieldsList", fields)
+    f.setAsBackgroundMesh(size)
+
+    for key, value in [
+            ("Mesh.MeshSizeExtendFromBoundary", 0), ("Mesh.MeshSizeFromPoints", 0),
+            ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.Algorithm", 6),  # Frontal-Delaunay
+            ("Mesh.RecombineAll", 0), ("Mesh.ElementOrder", 1),
+            ("General.NumThreads", 1), ("Mesh.SaveAll", 0),
+            ("Mesh.MshFileVersion", 4.1), ("Mesh.Binary", 0)]:
+        gmsh.option.setNumber(key, value)
+    model.mesh.generate(2)
+
+    # gmsh picks the format from the extension, so the temporary name must
+    # end in ".msh" (a bare "path.tmp" is rejected: "Unknown output file format")
+    tmp = path + ".tmp.msh"
+    gmsh.write(tmp)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------
+# generators
+
+
+def dfg(params, path):
+    """Schafer-Turek DFG benchmark: channel [0,2.2]x[0,0.41] minus the
+    cylinder of radius 0.05 centred at (0.2,0.2).
+
+    Names: "inlet" (x=0), "outlet" (x=2.2), "walls" (y=0, y=0.41), "cylinder".
+    Params: size (far field, 0.02), cylinder_size (size/4),
+    wake_size (box x in [0.1,1], y in [0.1,0.3]; size/2).
+    The size is cylinder_size up to distance 0.1 from the cylinder, growing
+    to size at distance 0.3; wake_size grows to size within 0.1 of the box.
+    """
+    p = _params("dfg", params, size=0.02, cylinder_size=None, wake_size=None)
+    size = p["size"]
+    cylinder_size = p["cylinder_size"] or size / 4
+    wake_size = p["wake_size"] or size / 2
+    with _new_model("dfg"):
+        occ = gmsh.model.occ
+        outer, sides = _rectangle(0.0, 0.0, 2.2, 0.41)
+        cylinder = occ.addCircle(0.2, 0.2, 0.0, 0.05)
+        surface = occ.addPlaneSurface([outer, occ.addCurveLoop([cylinder])])
+        groups = {"inlet": [sides["left"]], "outlet": [sides["right"]],
+                  "walls": [sides["bottom"], sides["top"]], "cylinder": [cylinder]}
+        fields = [_distance_threshold([cylinder], cylinder_size, size, 0.1, 0.3),
+                  _box(0.1, 1.0, 0.1, 0.3, wake_size, size, 0.1)]
+        _mesh_and_write(surface, groups, fields, path)
+
+
+def cavity(params, path):
+    """Lid-driven cavity: unit square [0,1]^2.
+
+    Names: "lid" (y=1), "walls" (x=0, x=1, y=0).
+    Params: size (0.02), wall_size (size at all four sides, default size;
+    grows linearly to `size` at distance 0.2 from the sides).
+    """
+    p = _params("cavity", params, size=0.02, wall_size=None)
+    size = p["size"]
+    wall_size = p["wall_size"] or size
+    with _new_model("cavity"):
+        outer, sides = _rectangle(0.0, 0.0, 1.0, 1.0)
+        surface = gmsh.model.occ.addPlaneSurface([outer])
+        groups = {"lid": [sides["top"]],
+                  "walls": [sides["left"], sides["bottom"], sides["right"]]}
+        fields = [_distance_threshold(list(sides.values()), wall_size, size, 0.0, 0.2)]
+        _mesh_and_write(surface, groups, fields, path)
+
+
+def cylinder_box(params, path):
+    """Flow past a cylinder at Re=1000 (the PFEM-2 paper's case): box
+    [-5,15]x[-5,5] minus the cylinder of diameter 1 centred at the origin.
+
+    Names: "inlet" (x=-5), "outlet" (x=15), "sides" (y=-5, y=5), "cylinder".
+    Params: size (far field, 0.5), cylinder_size (0.03),
+    wake_size (box x in [0.5,10], y in [-2,2]; 0.034).
+    The size grows from cylinder_size at distance 0.1 from the cylinder to
+    size at distance 2, and from wake_size to size within 2 of the wake box.
+    Defaults give 44,018 nodes / 87,811 triangles (the paper: 44,520 / 88,000).
+    """
+    p = _params("cylinder_box", params, size=0.5, cylinder_size=0.03, wake_size=0.034)
+    with _new_model("cylinder_box"):
+        occ = gmsh.model.occ
+        outer, sides = _rectangle(-5.0, -5.0, 15.0, 5.0)
+        cylinder = occ.addCircle(0.0, 0.0, 0.0, 0.5)
+        surface = occ.addPlaneSurface([outer, occ.addCurveLoop([cylinder])])
+        groups = {"inlet": [sides["left"]], "outlet": [sides["right"]],
+                  "sides": [sides["bottom"], sides["top"]], "cylinder": [cylinder]}
+        fields = [_distance_threshold([cylinder], p["cylinder_size"], p["size"], 0.1, 2.0),
+                  _box(0.5, 10.0, -2.0, 2.0, p["wake_size"], p["size"], 2.0)]
+        _mesh_and_write(surface, groups, fields, path)
+
+
+def _naca0012_points(n, alpha_deg):
+    """Upper (trailing edge -> leading edge) and lower (leading -> trailing
+    edge) NACA 0012 surface points, n per side with cosine spacing, chord 1,
+    leading edge at the origin, rotated by -alpha about (0.25, 0) (nose up)."""
+    a = math.radians(alpha_deg)
+
+    def point(x, y):  # rotate by -a about (0.25, 0)
+        dx = x - 0.25
+        return (0.25 + dx * math.cos(a) + y * math.sin(a),
+                -dx * math.sin(a) + y * math.cos(a))
+
+    def thickness(x):  # closed trailing edge: y_t(1) = 0
+        return 0.6 * (0.2969 * math.sqrt(x) - 0.1260 * x - 0.3516 * x**2
+                      + 0.2843 * x**3 - 0.1036 * x**4)
+
+    xs = [0.5 * (1 - math.cos(math.pi * i / (n - 1))) for i in range(n)]  # 0 -> 1
+    upper = [point(x, thickness(x)) for x in reversed(xs)]
+    lower = [point(x, -thickness(x)) for x in xs]
+    upper[0] = lower[-1] = point(1.0, 0.0)   # exactly the same trailing edge
+    return upper, lower
+
+
+def naca0012(params, path):
+    """NACA 0012 airfoil (chord 1, leading edge at the origin, angle of
+    attack alpha_deg nose up) in the box [-5,10]x[-5,5].
+
+    Names: "inlet" (x=-5), "outlet" (x=10), "sides" (y=-5, y=5), "airfoil".
+    Params: alpha_deg (4), size (far field, 0.5), airfoil_size (0.01),
+    wake_size (box x in [0,4], y in [-0.5,0.5]; 0.05).
+    The size is airfoil_size up to distance 0.36 from the airfoil, growing to
+    size at distance 3; wake_size grows to size within 1 of the wake box.
+    Defaults give 19,025 nodes / 37,746 triangles (the paper: 18,989 nodes).
+    """
+    p = _params("naca0012", params, alpha_deg=4.0, size=0.5,
+                airfoil_size=0.01, wake_size=0.05)
+    upper, lower = _naca0012_points(100, p["alpha_deg"])
+    with _new_model("naca0012"):
+        occ = gmsh.model.occ
+        outer, sides = _rectangle(-5.0, -5.0, 10.0, 5.0)
+        tags_up = [occ.addPoint(x, y, 0) for x, y in upper]
+        tags_low = [tags_up[-1]] + [occ.addPoint(x, y, 0) for x, y in lower[1:-1]] + [tags_up[0]]
+        airfoil = [occ.addSpline(tags_up), occ.addSpline(tags_low)]
+        surface = occ.addPlaneSurface([outer, occ.addCurveLoop(airfoil)])
+        groups = {"inlet": [sides["left"]], "outlet": [sides["right"]],
+                  "sides": [sides["bottom"], sides["top"]], "airfoil": airfoil}
+        fields = [_distance_threshold(airfoil, p["airfoil_size"], p["size"], 0.36, 3.0),
+                  _box(0.0, 4.0, -0.5, 0.5, p["wake_size"], p["size"], 1.0)]
+        _mesh_and_write(surface, groups, fields, path)
+
+
+# --------------------------------------------------------------------------
+# public API
+
+GENERATORS = {
+    "dfg": dfg,
+    "cavity": cavity,
+    "cylinder_box": cylinder_box,
+    "naca0012": naca0012,
+}
+
+
+def generate(kind, params, path):
+    """Write the mesh `kind` (a key of GENERATORS) with `params` to `path`."""
+    if kind not in GENERATORS:
+        raise ValueError(f"unknown mesh kind {kind!r}; valid kinds: {', '.join(GENERATORS)}")
+    GENERATORS[kind](params, path)

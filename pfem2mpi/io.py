@@ -1,0 +1,113 @@
+"""The run directory: resolved case, force histories (CSV), summary.json and a force plot.
+
+Only rank 0 writes.  Files are written to a temporary name and renamed, and the force CSVs are
+flushed every step, so an interrupted run leaves complete files behind.
+"""
+import csv
+import json
+import os
+
+from .config import to_toml
+
+FORCE_HEADER = ["step", "time", "fx", "fy", "cd", "cl"]
+
+
+def prepare(out_dir, case):
+    """Create the run directory (rank 0); raises OSError with the path if it cannot be written."""
+    os.makedirs(out_dir, exist_ok=True)
+    probe = os.path.join(out_dir, ".write-test")
+    with open(probe, "w") as f:
+        f.write("ok")
+    os.remove(probe)
+    write_atomic(os.path.join(out_dir, "case.toml"), to_toml(case))
+
+
+def write_atomic(path, text):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+class ForceLog:
+    """forces_<boundary>.csv with header step,time,fx,fy,cd,cl."""
+
+    def __init__(self, out_dir, boundary):
+        self.path = os.path.join(out_dir, f"forces_{boundary}.csv")
+        self.f = open(self.path, "w", newline="")
+        self.w = csv.writer(self.f)
+        self.w.writerow(FORCE_HEADER)
+        self.rows = []
+
+    def add(self, step, t, fx, fy, cd, cl):
+        row = [step, t, fx, fy, cd, cl]
+        self.rows.append(row)
+        self.w.writerow([step, repr(t), repr(fx), repr(fy), repr(cd), repr(cl)])
+        self.f.flush()
+
+    def close(self):
+        self.f.close()
+
+
+def read_forces(path):
+    """Columns of a force CSV as a dict of lists."""
+    with open(path) as f:
+        r = csv.DictReader(f)
+        rows = list(r)
+    return {k: [float(row[k]) for row in rows] for k in FORCE_HEADER}
+
+
+def write_summary(out_dir, summary):
+    write_atomic(os.path.join(out_dir, "summary.json"), json.dumps(summary, indent=2) + "\n")
+
+
+def plot_forces(out_dir, logs):
+    """forces.png: cd and cl against time for every force boundary."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for name, log in logs.items():
+        t = [r[1] for r in log.rows]
+        ax[0].plot(t, [r[4] for r in log.rows], label=name)
+        ax[1].plot(t, [r[5] for r in log.rows], label=name)
+    ax[0].set_ylabel("$c_D$")
+    ax[1].set_ylabel("$c_L$")
+    ax[1].set_xlabel("time")
+    ax[0].legend()
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    path = os.path.join(out_dir, "forces.png")
+    fig.savefig(path + ".tmp.png", dpi=110)
+    os.replace(path + ".tmp.png", path)
+    plt.close(fig)
+
+
+def write_fields(out_dir, points, cells, velocity, pressure, t, step):
+    """fields.npz: the final nodal fields in the mesh (file) numbering."""
+    import numpy as np
+    path = os.path.join(out_dir, "fields.npz")
+    np.savez(path + ".tmp.npz", points=points, cells=cells, velocity=velocity, pressure=pressure,
+             time=t, step=step)
+    os.replace(path + ".tmp.npz", path)
+
+
+def probe(fields, xy):
+    """P1 interpolation of the saved nodal fields at points xy (m, 2); NaN outside the mesh."""
+    import numpy as np
+    p = fields["points"][fields["cells"]]                     # (nc, 3, 2)
+    out_v = np.full((len(xy), 2), np.nan)
+    out_p = np.full(len(xy), np.nan)
+    d = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+    for k, (x, y) in enumerate(xy):
+        l1 = ((x - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (y - p[:, 0, 1])) / d
+        l2 = ((p[:, 1, 0] - p[:, 0, 0]) * (y - p[:, 0, 1]) - (x - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])) / d
+        lam = np.stack([1 - l1 - l2, l1, l2], axis=1)
+        inside = np.flatnonzero(lam.min(axis=1) >= -1e-10)
+        if len(inside):
+            c = inside[0]
+            out_v[k] = lam[c] @ fields["velocity"][fields["cells"][c]]
+            out_p[k] = lam[c] @ fields["pressure"][fields["cells"][c]]
+    return out_v, out_p

@@ -1,0 +1,334 @@
+"""The mesh: gmsh file read on rank 0, METIS partition, per-rank local mesh with one ghost-cell layer.
+
+Numbering.
+- The *mesh* numbering (`cell_gid`, `node_mid`) is the order of the gmsh file: it never depends on
+  the rank count and is what particles, checkpoints and outputs refer to.
+- The *PETSc* numbering of nodes (`node_gid`) is contiguous per rank: rank r owns
+  [node_range[0], node_range[1]).  A node is owned by the lowest rank among its cells' owners.
+- Local arrays list owned cells first (`n_own_cells`), then ghost cells (every other cell that
+  shares a vertex with an owned cell); owned nodes first (`n_own_nodes`), then ghost nodes.
+  Every cell touching an owned node is therefore local, so a rank can assemble its own matrix
+  rows completely from local cells.
+"""
+import ctypes
+import ctypes.util
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .parallel import RunError, on_root
+
+# edge k of a triangle is the one opposite vertex k
+EDGE = np.array([[1, 2], [2, 0], [0, 1]])
+WALL, OPEN = 0, 1                # boundary edge kinds for particles: clamp, or leave (outflow)
+INTERIOR, HALO = -1, -2          # entries of `nbr` that are not a local cell: see Mesh.nbr
+
+
+@dataclass
+class GlobalMesh:
+    points: np.ndarray      # (N, 2)
+    cells: np.ndarray       # (Nc, 3) int64, counter-clockwise
+    bedges: np.ndarray      # (Ne, 2) boundary edges (node ids)
+    btag: np.ndarray        # (Ne,) index into names
+    names: list             # boundary (physical group) names
+
+
+@dataclass
+class Mesh:
+    """Rank-local mesh; see the module docstring for the numbering."""
+    comm: object
+    points: np.ndarray       # (nl, 2) local nodes
+    cells: np.ndarray        # (ncl, 3) local node indices
+    n_own_cells: int
+    n_own_nodes: int
+    cell_gid: np.ndarray     # (ncl,) mesh cell id
+    cell_owner: np.ndarray   # (ncl,) rank owning each local cell
+    node_gid: np.ndarray     # (nl,) PETSc node number
+    node_mid: np.ndarray     # (nl,) mesh (file) node id
+    node_range: tuple
+    nbr: np.ndarray          # (ncl, 3) neighbour across edge k: local cell, -1 boundary, -2 off-rank
+    edge_bnd: np.ndarray     # (ncl, 3) boundary index of edge k, -1 if not a boundary edge
+    node_bnd: np.ndarray     # (nl,) int64 bit mask of the boundaries a node lies on
+    names: list
+    n_nodes: int             # global counts
+    n_cells: int
+    neighbours: np.ndarray   # ranks sharing ghost cells with this one
+    fingerprint: str
+    # geometry, filled by `geometry()`
+    area: np.ndarray = None
+    grad: np.ndarray = None  # (ncl, 3, 2) gradients of the P1 shape functions
+    bary: np.ndarray = None  # (ncl, 3, 3) lambda_k = bary[c,k,0] + bary[c,k,1] x + bary[c,k,2] y
+    h: np.ndarray = None     # (ncl,) cell size sqrt(2 area)
+
+    @property
+    def ghost_nodes(self):
+        return self.node_gid[self.n_own_nodes:]
+
+    def boundary_nodes(self, name):
+        """Local node indices on boundary `name`."""
+        bit = np.int64(1) << self.names.index(name)
+        return np.flatnonzero(self.node_bnd & bit)
+
+
+# ----------------------------------------------------------------------------------- reading
+def read_gmsh(path, size_factor=1.0):
+    """Read a gmsh .msh (2.2 or 4.1) or .geo file with the gmsh API; returns a GlobalMesh."""
+    import gmsh
+
+    if not os.path.isfile(path):
+        raise RunError(f"mesh file {path!r} does not exist")
+    from .geometry import _gmsh_initialized
+
+    own = not _gmsh_initialized()
+    if own:
+        gmsh.initialize(readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.clear()
+        try:
+            gmsh.open(path)
+        except Exception as e:
+            raise RunError(f"mesh file {path!r} cannot be read by gmsh: {e}") from None
+        if path.endswith(".geo"):
+            gmsh.option.setNumber("Mesh.MeshSizeFactor", size_factor)
+            gmsh.model.mesh.generate(2)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        if len(tags) == 0:
+            raise RunError(f"mesh file {path!r} holds no nodes")
+        index = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(len(tags))
+        xy = coords.reshape(-1, 3)[:, :2]
+
+        tri = []
+        for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=2)):
+            if etype != 2:
+                raise RunError(f"mesh {path!r}: only 3-node triangles are supported, found gmsh "
+                               f"element type {etype}")
+            tri.append(enodes.reshape(-1, 3))
+        if not tri:
+            raise RunError(f"mesh {path!r} holds no triangles")
+        cells = index[np.concatenate(tri).astype(np.int64)]
+
+        names, bedges, btag = [], [], []
+        for dim, ptag in gmsh.model.getPhysicalGroups(dim=1):
+            name = gmsh.model.getPhysicalName(dim, ptag)
+            if not name:
+                raise RunError(f"mesh {path!r}: physical curve group {ptag} has no name; "
+                               "name every boundary group in gmsh")
+            if name not in names:
+                names.append(name)
+            for ent in gmsh.model.getEntitiesForPhysicalGroup(dim, ptag):
+                for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=1, tag=ent)):
+                    if etype != 1:
+                        raise RunError(f"mesh {path!r}: boundary elements must be 2-node lines")
+                    e = index[enodes.astype(np.int64)].reshape(-1, 2)
+                    bedges.append(e)
+                    btag.append(np.full(len(e), names.index(name)))
+        if not names:
+            raise RunError(f"mesh {path!r} has no named physical curve groups: the boundaries "
+                           "must be named physical groups")
+    finally:
+        if own:
+            gmsh.finalize()
+
+    # keep only the nodes that triangles use
+    used = np.unique(cells)
+    renum = np.full(len(xy), -1, dtype=np.int64)
+    renum[used] = np.arange(len(used))
+    bedges = renum[np.concatenate(bedges)]
+    if (bedges < 0).any():
+        raise RunError(f"mesh {path!r}: boundary edges use nodes that no triangle uses")
+    return orient(GlobalMesh(xy[used].copy(), renum[cells], bedges, np.concatenate(btag), names), path)
+
+
+def orient(gm, where="mesh"):
+    """Make every triangle counter-clockwise; reject degenerate ones."""
+    p = gm.points[gm.cells]
+    a2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - \
+         (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+    scale = np.ptp(gm.points, axis=0).max() ** 2
+    bad = np.abs(a2) <= 1e-14 * scale
+    if bad.any():
+        c = int(np.flatnonzero(bad)[0])
+        raise RunError(f"{where}: {bad.sum()} degenerate (zero-area) triangle(s), first is cell {c} "
+                       f"with nodes {gm.cells[c].tolist()}")
+    neg = a2 < 0
+    gm.cells[neg] = gm.cells[neg][:, [0, 2, 1]]
+    return gm
+
+
+def mesh_source(case, cache_dir=None):
+    """Path of the .msh/.geo file for a case, generating (and caching) it with gmsh if asked."""
+    m = case["mesh"]
+    if m["file"] is not None:
+        return m["file"]
+    from . import geometry
+
+    if m["generator"] not in geometry.GENERATORS:
+        raise RunError(f"mesh.generator = {m['generator']!r} is unknown; "
+                       f"known: {sorted(geometry.GENERATORS)}")
+    key = hashlib.sha1(json.dumps([m["generator"], m["params"]], sort_keys=True).encode()).hexdigest()[:12]
+    cache_dir = cache_dir or os.environ.get("PFEM2MPI_CACHE",
+                                            os.path.join(os.path.expanduser("~"), ".cache", "pfem2mpi"))
+    os.makedirs(cache_dir, exist_ok=True)
+    path = os.path.join(cache_dir, f"{m['generator']}-{key}.msh")
+    if not os.path.isfile(path):
+        geometry.generate(m["generator"], dict(m["params"]), path)
+    return path
+
+
+# ------------------------------------------------------------------------------ connectivity
+def neighbours(cells, n_nodes):
+    """nbr[c, k] = cell across edge k (opposite vertex k), -1 on the boundary."""
+    nc = len(cells)
+    e = np.sort(cells[:, EDGE], axis=2).reshape(-1, 2)          # (3 nc, 2)
+    key = e[:, 0] * n_nodes + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    nbr = np.full(3 * nc, INTERIOR, dtype=np.int64)
+    same = np.flatnonzero(ks[1:] == ks[:-1])
+    if len(same) and (np.diff(same) == 1).any():
+        raise RunError("mesh is not manifold: an edge is shared by more than two triangles")
+    a, b = order[same], order[same + 1]
+    nbr[a] = b // 3
+    nbr[b] = a // 3
+    return nbr.reshape(nc, 3), key.reshape(nc, 3)
+
+
+def boundary_map(gm, nbr, ekey):
+    """edge_bnd[c, k] = boundary index of the boundary edge k of cell c (-1 if interior)."""
+    n = len(gm.points)
+    bkey = np.sort(gm.bedges, axis=1)
+    bkey = bkey[:, 0] * n + bkey[:, 1]
+    edge_bnd = np.full(nbr.shape, -1, dtype=np.int64)
+    open_ = np.flatnonzero(nbr.ravel() == INTERIOR)
+    order = np.argsort(bkey)
+    pos = np.searchsorted(bkey[order], ekey.ravel()[open_])
+    pos = np.minimum(pos, len(bkey) - 1)
+    hit = bkey[order][pos] == ekey.ravel()[open_]
+    if not hit.all():
+        c = open_[~hit][0] // 3
+        raise RunError(f"mesh: {int((~hit).sum())} boundary edge(s) belong to no named physical "
+                       f"group (first in cell {c}, near {gm.points[gm.cells[c]].mean(0).round(4).tolist()})")
+    edge_bnd.ravel()[open_] = gm.btag[order][pos]
+    return edge_bnd
+
+
+# ---------------------------------------------------------------------------------- partition
+def metis_partition(cells, n_nodes, nparts):
+    """Cell partition with METIS_PartMeshDual (Debian's libmetis5, 32-bit indices)."""
+    if nparts == 1:
+        return np.zeros(len(cells), dtype=np.int64)
+    name = ctypes.util.find_library("metis") or "libmetis.so.5"
+    lib = ctypes.CDLL(name)
+    idx = ctypes.c_int32
+    P = ctypes.POINTER(idx)
+    ne, nn = idx(len(cells)), idx(n_nodes)
+    eptr = np.arange(0, 3 * len(cells) + 1, 3, dtype=np.int32)
+    eind = np.ascontiguousarray(cells, dtype=np.int32).ravel()
+    opts = np.zeros(40, dtype=np.int32)
+    lib.METIS_SetDefaultOptions(opts.ctypes.data_as(P))
+    epart = np.zeros(len(cells), dtype=np.int32)
+    npart = np.zeros(n_nodes, dtype=np.int32)
+    objval = idx(0)
+    status = lib.METIS_PartMeshDual(ctypes.byref(ne), ctypes.byref(nn), eptr.ctypes.data_as(P),
+                                    eind.ctypes.data_as(P), None, None, ctypes.byref(idx(2)),
+                                    ctypes.byref(idx(nparts)), None, opts.ctypes.data_as(P),
+                                    ctypes.byref(objval), epart.ctypes.data_as(P),
+                                    npart.ctypes.data_as(P))
+    if status != 1:
+        raise RunError(f"METIS_PartMeshDual failed with status {status}")
+    part = epart.astype(np.int64)
+    if len(np.unique(part)) != nparts:
+        raise RunError(f"METIS gave {len(np.unique(part))} non-empty parts for {nparts} ranks: "
+                       "the mesh is too small for this many ranks")
+    return part
+
+
+def fingerprint(gm):
+    h = hashlib.sha1()
+    h.update(np.ascontiguousarray(gm.cells, dtype=np.int64).tobytes())
+    h.update(np.round(gm.points, 12).tobytes())
+    h.update(json.dumps(gm.names).encode())
+    return h.hexdigest()[:16]
+
+
+def split(gm, nparts):
+    """On rank 0: the local-mesh dictionaries of every rank."""
+    N, Nc = len(gm.points), len(gm.cells)
+    nbr_g, ekey = neighbours(gm.cells, N)
+    edge_bnd_g = boundary_map(gm, nbr_g, ekey)
+    part = metis_partition(gm.cells, N, nparts)
+
+    node_owner = np.full(N, nparts, dtype=np.int64)
+    np.minimum.at(node_owner, gm.cells.ravel(), np.repeat(part, 3))
+    order = np.lexsort((np.arange(N), node_owner))
+    gid = np.empty(N, dtype=np.int64)
+    gid[order] = np.arange(N)
+    counts = np.bincount(node_owner, minlength=nparts)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+
+    node_bnd = np.zeros(N, dtype=np.int64)
+    for b in range(len(gm.names)):
+        nodes = np.unique(gm.bedges[gm.btag == b])
+        node_bnd[nodes] |= np.int64(1) << b
+    fp = fingerprint(gm)
+
+    out = []
+    for r in range(nparts):
+        own = np.flatnonzero(part == r)
+        touch = np.zeros(N, dtype=bool)
+        touch[gm.cells[own]] = True
+        ghost = np.flatnonzero(touch[gm.cells].any(axis=1) & (part != r))
+        lc = np.concatenate([own, ghost])
+        nodes = np.unique(gm.cells[lc])
+        mine = node_owner[nodes] == r
+        onodes, gnodes = nodes[mine], nodes[~mine]
+        lnodes = np.concatenate([onodes[np.argsort(gid[onodes])], gnodes[np.argsort(gid[gnodes])]])
+        lidx = np.full(N, -1, dtype=np.int64)
+        lidx[lnodes] = np.arange(len(lnodes))
+        cidx = np.full(Nc, -1, dtype=np.int64)
+        cidx[lc] = np.arange(len(lc))
+        nb = nbr_g[lc]
+        lnb = np.where(nb >= 0, cidx[np.maximum(nb, 0)], INTERIOR)
+        lnb = np.where((nb >= 0) & (lnb < 0), HALO, lnb)
+        out.append(dict(points=gm.points[lnodes], cells=lidx[gm.cells[lc]], n_own_cells=len(own),
+                        n_own_nodes=len(onodes), cell_gid=lc, cell_owner=part[lc],
+                        node_gid=gid[lnodes], node_mid=lnodes,
+                        node_range=(int(starts[r]), int(starts[r + 1])), nbr=lnb,
+                        edge_bnd=edge_bnd_g[lc], node_bnd=node_bnd[lnodes], names=list(gm.names),
+                        n_nodes=N, n_cells=Nc, neighbours=np.setdiff1d(np.unique(part[ghost]), [r]),
+                        fingerprint=fp))
+    return out
+
+
+def geometry(m):
+    """Areas, shape-function gradients, barycentric maps and sizes of the local cells."""
+    p = m.points[m.cells]                                    # (nc, 3, 2)
+    x, y = p[..., 0], p[..., 1]
+    # lambda_k = (a_k + b_k x + c_k y) / (2A) with the usual cyclic formulas
+    i, j = [1, 2, 0], [2, 0, 1]
+    a = x[:, i] * y[:, j] - x[:, j] * y[:, i]
+    b = y[:, i] - y[:, j]
+    c = x[:, j] - x[:, i]
+    two_a = a.sum(axis=1)
+    m.area = 0.5 * two_a
+    m.bary = np.stack([a, b, c], axis=2) / two_a[:, None, None]
+    m.grad = m.bary[:, :, 1:].copy()
+    m.h = np.sqrt(2.0 * m.area)
+    return m
+
+
+def load_mesh(comm, case):
+    """Read (or generate) the case's mesh on rank 0, partition it and give each rank its Mesh."""
+    def build():
+        path = mesh_source(case)
+        gm = read_gmsh(path, case["mesh"]["size_factor"])
+        return split(gm, comm.size)
+
+    parts = on_root(comm, build)
+    local = comm.scatter(parts, root=0)
+    return geometry(Mesh(comm=comm, **local))

@@ -1,0 +1,334 @@
+"""The fixed-mesh PFEM-2 time step (Idelsohn et al. 2013, section 3.2, steps I to X).
+
+Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
+  M, M_L   consistent / lumped mass      K   viscous matrix (symmetric gradient)
+  G        int N_i grad N_j (nodal force of a pressure gradient)
+  C        int N_q div(N_j) (weak divergence)     L   int grad N . grad N
+  S, S_Pi  pressure stabilisation int tau grad q . (grad p - Pi), Pi the projected grad p
+
+  I    a^n = M_L^-1 (-K V^n - G p^n) / rho  (= (g - Pi)^n / rho); at Dirichlet nodes dV_D/dt
+  II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS)
+  III  the particle increments v_p - V^n(x_p) are projected to the nodes:  dV^
+  IV   [rho M + theta dt K] dV = rho M dV^             (implicit viscous correction)
+       V~ = V^n + dV
+  V    [theta dt L + S] dp = -rho C V~ - S p^n + S_Pi Pi^n      (pressure increment)
+  VI   dPi = M_L^-1 G dp
+  VIII V^{n+1} = V~ - theta dt / rho dPi  (Dirichlet values re-imposed)
+  VII  particles: v_p += N(x_p) (V^{n+1} - V^n - dV^)   (the nodal correction, FLIP-style)
+  IX   p^{n+1} = p^n + dp;  particles reseeded to [min, max] per sub-element
+  X    t += dt
+
+theta = 1/2 is the paper's dt/2 (trapezoidal viscous and pressure increments).  The matrices of
+IV and V are constant: assembled and factorised once (MUMPS), and only refactorised if dt changes.
+"""
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from mpi4py import MPI
+from petsc4py import PETSc
+
+from . import fem, particles as P
+from .boundary import setup as setup_bc
+from .config import evaluate
+from .migration import Migrator
+from .parallel import RunError, ghost_vec, sum_ghosts, update_ghosts
+from .projection import NMOM, project
+
+STAGES = ["I_acceleration", "II_streamlines", "II_migration", "III_projection", "IV_viscous",
+          "V_pressure", "VI_IX_correction", "reseed", "forces", "output"]
+
+
+class Nodal:
+    """A nodal field: numpy array (n_local_nodes, bs) that is also the storage of a ghosted Vec."""
+
+    def __init__(self, mesh, bs):
+        nl = len(mesh.points)
+        self.a = np.zeros((nl, bs))
+        self.vec = PETSc.Vec().createGhostWithArray(mesh.ghost_nodes.astype(PETSc.IntType),
+                                                    self.a.ravel(), size=(mesh.n_own_nodes * bs,
+                                                                          mesh.n_nodes * bs),
+                                                    bsize=bs, comm=mesh.comm)
+        self.n_own = mesh.n_own_nodes
+
+    @property
+    def own(self):
+        return self.a[:self.n_own]
+
+    def update(self):
+        update_ghosts(self.vec)
+
+
+@dataclass
+class Operators:
+    K: PETSc.Mat
+    G: PETSc.Mat
+    C: PETSc.Mat
+    S: PETSc.Mat
+    S_Pi: PETSc.Mat
+    M: PETSc.Mat
+    v_lift: PETSc.Mat
+    p_lift: PETSc.Mat
+    ksp_v: PETSc.KSP
+    ksp_p: PETSc.KSP
+    ml: np.ndarray        # lumped mass of the owned nodes
+    dt: float
+
+
+def build_operators(mesh, bc, case, dt):
+    """Assemble every constant matrix and factorise the two implicit systems once."""
+    comm = mesh.comm
+    rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
+    theta = case["solver"]["theta"]
+    area, grad = mesh.area, mesh.grad
+    tau = fem.stabilisation_tau(mesh.h, mu / rho, dt)
+    Me = fem.element_mass(area)
+    Ke = fem.element_viscous(area, grad, mu)
+    Le = fem.element_laplace(area, grad)
+    M2 = np.zeros((len(area), 6, 6))
+    M2[:, 0::2, 0::2] = Me
+    M2[:, 1::2, 1::2] = Me
+
+    T = fem.Triplets
+    K = T(mesh, Ke, 2, 2).petsc(comm)
+    M = T(mesh, rho * M2, 2, 2).petsc(comm)
+    G = T(mesh, fem.element_gradient(area, grad), 2, 1).petsc(comm)
+    C = T(mesh, fem.element_divergence(area, grad), 1, 2).petsc(comm)
+    S = T(mesh, tau[:, None, None] * Le, 1, 1).petsc(comm)
+    S_Pi = T(mesh, fem.element_stab_projection(area, grad, tau), 1, 2).petsc(comm)
+
+    vfix = bc.vel_dof_mask(len(mesh.points))
+    Av, v_lift = T(mesh, rho * M2 + theta * dt * Ke, 2, 2).eliminate(vfix, vfix)
+    pfix = bc.p_mask(len(mesh.points))
+    Ap, p_lift = T(mesh, theta * dt * Le + tau[:, None, None] * Le, 1, 1).eliminate(pfix, pfix)
+    opts = PETSc.Options()
+    for k, v in case["solver"]["petsc_options"].items():
+        opts.setValue(k, v)
+    ksp_v = fem.lu_solver(comm, Av.petsc(comm), "vel_")
+    ksp_p = fem.lu_solver(comm, Ap.petsc(comm), "p_")
+
+    ml = np.zeros(len(mesh.points))
+    np.add.at(ml, mesh.cells, fem.element_lumped_mass(area))
+    return Operators(K, G, C, S, S_Pi, M, v_lift.petsc(comm), p_lift.petsc(comm), ksp_v, ksp_p,
+                     ml[:mesh.n_own_nodes].copy(), dt)
+
+
+@dataclass
+class State:
+    V: Nodal
+    p: Nodal
+    parts: P.Particles
+    t: float = 0.0
+    step: int = 0
+    seeded: int = 0        # particle balance: seeded - outflow - deleted = alive (global sums)
+    outflow: int = 0
+    deleted: int = 0
+
+
+@dataclass
+class Counters:
+    seconds: dict = field(default_factory=lambda: {s: 0.0 for s in STAGES})
+    substeps: int = 0
+    overruns: int = 0
+    empty_nodes: int = 0
+    cfl_max: float = 0.0
+
+
+class Timer:
+    """Accumulates wall time per stage and mirrors the stages as PETSc log events."""
+
+    def __init__(self, counters):
+        self.c = counters
+        self.events = {s: PETSc.Log.Event(f"pfem2:{s}") for s in STAGES}
+
+    def __call__(self, stage):
+        timer = self
+
+        class _Ctx:
+            def __enter__(self):
+                timer.events[stage].begin()
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.c.seconds[stage] += time.perf_counter() - self.t0
+                timer.events[stage].end()
+        return _Ctx()
+
+
+class Solver:
+    """Holds the constant data of a run (mesh, boundary conditions, operators, work fields) and
+    advances a State one step at a time."""
+
+    def __init__(self, mesh, case):
+        self.mesh, self.case = mesh, case
+        self.comm = mesh.comm
+        self.rho = case["fluid"]["density"]
+        self.mu = case["fluid"]["viscosity"]
+        self.theta = case["solver"]["theta"]
+        self.pc = case["particles"]
+        self.bc = setup_bc(mesh, case)
+        self.dt = case["time"]["dt"]
+        self.ops = build_operators(mesh, self.bc, case, self.dt)
+        self.migrator = Migrator(mesh)
+        self.counters = Counters()
+        self.timer = Timer(self.counters)
+        # work fields
+        self.A = Nodal(mesh, 2)
+        self.Pi = Nodal(mesh, 2)
+        self.dVhh = Nodal(mesh, 2)
+        self.dV = Nodal(mesh, 2)
+        self.Vt = Nodal(mesh, 2)
+        self.dPi = Nodal(mesh, 2)
+        self.corr = Nodal(mesh, 2)
+        self.dp = Nodal(mesh, 1)
+        self.work2 = Nodal(mesh, 2)
+        self.rhs_v = self.ops.K.createVecLeft()
+        self.rhs_p = self.ops.C.createVecLeft()
+        self.fix_v = self.ops.K.createVecRight()
+        self.fix_p = self.ops.C.createVecLeft()
+        self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
+                             mesh.ghost_nodes.astype(PETSc.IntType), NMOM)
+        self.ml2 = np.repeat(self.ops.ml, 2)
+        vn = self.bc.vel_nodes
+        self.vdof_own = np.concatenate([2 * vn[vn < mesh.n_own_nodes], 2 * vn[vn < mesh.n_own_nodes] + 1])
+        self.vn_own = vn < mesh.n_own_nodes
+        self.pn_own = self.bc.p_nodes < mesh.n_own_nodes
+
+    # ------------------------------------------------------------------ initial state
+    def initial_state(self):
+        mesh = self.mesh
+        V, p = Nodal(mesh, 2), Nodal(mesh, 1)
+        ex, ey = self.case["initial"]["velocity"]
+        x, y = mesh.points.T
+        V.a[:, 0] = evaluate(ex, x, y, 0.0)
+        V.a[:, 1] = evaluate(ey, x, y, 0.0)
+        V.a[self.bc.vel_nodes] = self.bc.velocity(mesh, 0.0)
+        p.a[self.bc.p_nodes, 0] = self.bc.pressure(mesh, 0.0)
+        parts = P.initial_particles(mesh, self.pc["initial_per_subelement"], V.a)
+        s = State(V, p, parts)
+        s.seeded = self.comm.allreduce(len(parts), op=MPI.SUM)
+        return s
+
+    # ------------------------------------------------------------------ the step
+    def step(self, s):
+        mesh, ops, bc, T = self.mesh, self.ops, self.bc, self.timer
+        dt, rho, theta = self.dt, self.rho, self.theta
+        t1 = s.t + dt
+        VD0 = bc.velocity(mesh, s.t)
+        VD1 = bc.velocity(mesh, t1)
+
+        with T("I_acceleration"):
+            ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
+            ops.K.mult(s.V.vec, self.A.vec)                   # K V
+            self.A.own[:] = -(self.A.own + self.Pi.own) / (rho * self.ops.ml[:, None])
+            self.Pi.own[:] /= self.ops.ml[:, None]
+            self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
+            self.A.update()
+
+        parts = s.parts
+        with T("II_streamlines"):
+            P.substeps(parts.x, parts.cell, s.V.a, dt, self.pc["substep_courant"],
+                       self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
+                       parts.nsub, parts.dts)
+            parts.status[:] = P.ACTIVE
+            mig_time = [0.0]
+
+            def integrate(pp):
+                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, s.V.a,
+                                       self.A.a, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
+                                       bc.edge_kind, mesh.n_own_cells)
+                self.counters.substeps += taken
+                self.counters.overruns += over
+
+            t0 = time.perf_counter()
+            self.migrator.run(parts, integrate)
+            out = parts.status == P.OUTFLOW
+            s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
+            parts.keep(~out)
+            mig_time[0] = time.perf_counter() - t0
+        parts.sort()
+
+        with T("III_projection"):
+            Vn_at = np.empty_like(parts.v)
+            P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, Vn_at)
+            fallback = dt * self.A.a
+            self.dVhh.a[:], empty = project(mesh, parts.x, parts.v - Vn_at, parts.cell, self.mom,
+                                            fallback)
+            self.counters.empty_nodes += empty
+
+        with T("IV_viscous"):
+            # fixed values of the increment: V_D(t^{n+1}) - V^n at Dirichlet dofs
+            fixv = self.work2
+            fixv.a[:] = 0.0
+            fixv.a[bc.vel_nodes] = VD1 - s.V.a[bc.vel_nodes]
+            ops.M.mult(self.dVhh.vec, self.rhs_v)
+            ops.v_lift.mult(fixv.vec, self.fix_v)
+            self.rhs_v.axpy(-1.0, self.fix_v)
+            with self.rhs_v as r:
+                r[self.vdof_own] = fixv.own.ravel()[self.vdof_own]
+            ops.ksp_v.solve(self.rhs_v, self.dV.vec)
+            self.Vt.own[:] = s.V.own + self.dV.own
+            self.Vt.update()
+
+        with T("V_pressure"):
+            fixp = self.dp
+            fixp.a[:] = 0.0
+            pD1 = bc.pressure(mesh, t1)
+            fixp.a[bc.p_nodes, 0] = pD1 - s.p.a[bc.p_nodes, 0]
+            ops.C.mult(self.Vt.vec, self.rhs_p)
+            self.rhs_p.scale(-rho)
+            ops.S.mult(s.p.vec, self.fix_p)
+            self.rhs_p.axpy(-1.0, self.fix_p)
+            ops.S_Pi.multAdd(self.Pi.vec, self.rhs_p, self.rhs_p)
+            ops.p_lift.mult(fixp.vec, self.fix_p)
+            self.rhs_p.axpy(-1.0, self.fix_p)
+            pdofs = bc.p_nodes[self.pn_own]
+            with self.rhs_p as r:
+                r[pdofs] = fixp.a[pdofs, 0]
+            ops.ksp_p.solve(self.rhs_p, self.dp.vec)
+            self.dp.update()
+
+        with T("VI_IX_correction"):
+            ops.G.mult(self.dp.vec, self.dPi.vec)
+            self.dPi.own[:] /= self.ops.ml[:, None]
+            V0 = s.V.a.copy()
+            s.V.own[:] = self.Vt.own - theta * dt / rho * self.dPi.own
+            s.V.a[bc.vel_nodes[self.vn_own]] = VD1[self.vn_own]
+            s.V.update()
+            # particle correction: the nodal change since the projection
+            self.corr.a[:] = s.V.a - (V0 + self.dVhh.a)
+            dv = np.empty_like(parts.v)
+            P.interpolate(self.corr.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
+            parts.v += dv
+            s.p.own[:] += self.dp.own
+            s.p.update()
+
+        with T("reseed"):
+            added, deleted = P.reseed(mesh, parts, self.pc["min_per_subelement"],
+                                      self.pc["max_per_subelement"], s.step + 1, s.V.a)
+            s.seeded += self.comm.allreduce(added, op=MPI.SUM)
+            s.deleted += self.comm.allreduce(deleted, op=MPI.SUM)
+
+        s.t = t1
+        s.step += 1
+        return V0
+
+    # ------------------------------------------------------------------ diagnostics
+    def cfl(self, V):
+        """(max, mean) over the cells of |V| dt / h, |V| the mean of the vertex speeds."""
+        m = self.mesh
+        sp = np.linalg.norm(V.a[m.cells[:m.n_own_cells]], axis=2).mean(axis=1)
+        c = sp * self.dt / m.h[:m.n_own_cells]
+        mx = self.comm.allreduce(float(c.max()) if len(c) else 0.0, op=MPI.MAX)
+        tot = self.comm.allreduce(float(c.sum()), op=MPI.SUM)
+        return mx, tot / m.n_cells
+
+    def balance(self, s):
+        alive = self.comm.allreduce(len(s.parts), op=MPI.SUM)
+        return alive, s.seeded - s.outflow - s.deleted
+
+    def check_finite(self, s):
+        ok = bool(np.isfinite(s.V.own).all() and np.isfinite(s.p.own).all())
+        if not self.comm.allreduce(ok, op=MPI.LAND):
+            raise RunError(f"the solution is no longer finite at step {s.step}, t = {s.t:.6g}: "
+                           "the run blew up (try a smaller time.dt)")
