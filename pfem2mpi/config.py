@@ -41,9 +41,11 @@ SCHEMA = {
         "initial_per_subelement": (int, 2),
         "substep_courant": (float, 0.25),   # sub-step length as a fraction of the cell size
         "max_substeps": (int, 50),
+        "pic_fraction": (float, 0.0),      # 0: paper's update (add the nodal correction); 1: PIC
     },
     "solver": {
-        "theta": (float, 0.5),    # implicit fraction of the viscous and pressure increments (paper: dt/2)
+        "theta_viscous": (float, 0.5),    # implicit viscous increment [M + theta dt K] (paper: 1/2)
+        "theta_pressure": (float, 1.0),   # pressure increment [theta dt L + S] (paper: 1/2, see solver.py)
         "petsc_options": (dict, {}),
     },
     "initial": {
@@ -175,8 +177,9 @@ def validate(raw, source="<case>"):
                         f" must lie between min and max per sub-element")
     if not 0 < p["substep_courant"] <= 1:
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
-    if not 0 < case["solver"]["theta"] <= 1:
-        raise CaseError(f"{source}: solver.theta = {case['solver']['theta']}: must be in (0, 1]")
+    for k in ("theta_viscous", "theta_pressure"):
+        if not 0 < case["solver"][k] <= 1:
+            raise CaseError(f"{source}: solver.{k} = {case['solver'][k]}: must be in (0, 1]")
     m = case["mesh"]
     if (m["file"] is None) == (m["generator"] is None):
         raise CaseError(f"{source}: [mesh] needs exactly one of 'file' or 'generator'")

@@ -79,7 +79,7 @@ def build_operators(mesh, bc, case, dt):
     """Assemble every constant matrix and factorise the two implicit systems once."""
     comm = mesh.comm
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
-    theta = case["solver"]["theta"]
+    th_v, th_p = case["solver"]["theta_viscous"], case["solver"]["theta_pressure"]
     area, grad = mesh.area, mesh.grad
     tau = fem.stabilisation_tau(mesh.h, mu / rho, dt)
     Me = fem.element_mass(area)
@@ -98,9 +98,9 @@ def build_operators(mesh, bc, case, dt):
     S_Pi = T(mesh, fem.element_stab_projection(area, grad, tau), 1, 2).petsc(comm)
 
     vfix = bc.vel_dof_mask(len(mesh.points))
-    Av, v_lift = T(mesh, rho * M2 + theta * dt * Ke, 2, 2).eliminate(vfix, vfix)
+    Av, v_lift = T(mesh, rho * M2 + th_v * dt * Ke, 2, 2).eliminate(vfix, vfix)
     pfix = bc.p_mask(len(mesh.points))
-    Ap, p_lift = T(mesh, theta * dt * Le + tau[:, None, None] * Le, 1, 1).eliminate(pfix, pfix)
+    Ap, p_lift = T(mesh, th_p * dt * Le + tau[:, None, None] * Le, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
     for k, v in case["solver"]["petsc_options"].items():
         opts.setValue(k, v)
@@ -164,7 +164,7 @@ class Solver:
         self.comm = mesh.comm
         self.rho = case["fluid"]["density"]
         self.mu = case["fluid"]["viscosity"]
-        self.theta = case["solver"]["theta"]
+        self.theta = case["solver"]["theta_pressure"]
         self.pc = case["particles"]
         self.bc = setup_bc(mesh, case)
         self.dt = case["time"]["dt"]
@@ -300,6 +300,11 @@ class Solver:
             dv = np.empty_like(parts.v)
             P.interpolate(self.corr.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
             parts.v += dv
+            alpha = self.pc["pic_fraction"]
+            if alpha > 0.0:
+                P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
+                parts.v *= 1.0 - alpha
+                parts.v += alpha * dv
             s.p.own[:] += self.dp.own
             s.p.update()
 
