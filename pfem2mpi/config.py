@@ -41,7 +41,8 @@ SCHEMA = {
         "initial_per_subelement": (int, 2),
         "substep_courant": (float, 0.25),   # sub-step length as a fraction of the cell size
         "max_substeps": (int, 50),
-        "pic_fraction": (float, 0.0),      # 0: paper's update (add the nodal correction); 1: PIC
+        "projection": (str, "linear"),     # shadow-region fit: "linear" (exact for linear fields) or "mean"
+        "pic_fraction": (float, 1.0),      # 1: reset to the nodal field (PIC); 0: the paper's FLIP-style update
     },
     "solver": {
         "theta_viscous": (float, 0.5),    # implicit viscous increment [M + theta dt K] (paper: 1/2)
@@ -175,6 +176,8 @@ def validate(raw, source="<case>"):
     if not p["min_per_subelement"] <= p["initial_per_subelement"] <= p["max_per_subelement"]:
         raise CaseError(f"{source}: particles.initial_per_subelement = {p['initial_per_subelement']}"
                         f" must lie between min and max per sub-element")
+    if p["projection"] not in ("linear", "mean"):
+        raise CaseError(f"{source}: particles.projection = {p['projection']!r}: expected 'linear' or 'mean'")
     if not 0 < p["substep_courant"] <= 1:
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
     for k in ("theta_viscous", "theta_pressure"):

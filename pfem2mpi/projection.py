@@ -82,7 +82,7 @@ def fit(mom, fallback, out, min_det):
     return empty
 
 
-def project(mesh, parts_x, values, cell, mom_vec, fallback, min_det=1e-3):
+def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=1e-3):
     """Project particle `values` (n, 2) to the local nodes; returns (nodal (nl, 2), n_empty owned).
 
     mom_vec: a ghosted PETSc vector of block size NMOM over the nodes (reused between calls).
@@ -92,6 +92,8 @@ def project(mesh, parts_x, values, cell, mom_vec, fallback, min_det=1e-3):
         mom[:] = 0.0
         moments(parts_x, values, cell, mesh.cells, mesh.bary, mesh.points, mom)
     sum_ghosts(mom_vec)
+    if not linear:
+        min_det = np.inf
     out = np.empty((len(mesh.points), 2))
     with mom_vec.localForm() as lf:
         empty_own = fit(lf.array.reshape(-1, NMOM)[:mesh.n_own_nodes], fallback[:mesh.n_own_nodes],

@@ -253,7 +253,7 @@ class Solver:
             P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, Vn_at)
             fallback = dt * self.A.a
             self.dVhh.a[:], empty = project(mesh, parts.x, parts.v - Vn_at, parts.cell, self.mom,
-                                            fallback)
+                                            fallback, linear=self.pc["projection"] == "linear")
             self.counters.empty_nodes += empty
 
         with T("IV_viscous"):
