@@ -45,7 +45,7 @@ SCHEMA = {
         "pic_fraction": (float, 1.0),      # 1: reset to the nodal field (PIC); 0: the paper's FLIP-style update
     },
     "solver": {
-        "theta_viscous": (float, 0.5),    # implicit viscous increment [M + theta dt K] (paper: 1/2)
+        "theta_viscous": (float, 1.0),    # implicit viscous increment [M + theta dt K] (paper: 1/2, see solver.py)
         "theta_pressure": (float, 1.0),   # pressure increment [theta dt L + S] (paper: 1/2, see solver.py)
         "petsc_options": (dict, {}),
     },

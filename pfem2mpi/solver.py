@@ -18,8 +18,16 @@ Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
   IX   p^{n+1} = p^n + dp;  particles reseeded to [min, max] per sub-element
   X    t += dt
 
-theta = 1/2 is the paper's dt/2 (trapezoidal viscous and pressure increments).  The matrices of
-IV and V are constant: assembled and factorised once (MUMPS), and only refactorised if dt changes.
+theta = 1/2 is the paper's dt/2 (trapezoidal increments); both are case options.  The defaults are
+theta = 1 for both, because with 1/2
+- the pressure increment is only neutrally stable: an error e in p^n comes back as -e in p^{n+1}
+  (dp = -2e), so start-up pressure errors ring for ever (measured: the Re 100 cavity diverges
+  at dt = 0.05);
+- the viscous increment, explicit along the particle paths and implicit at the nodes, lets a
+  slow instability grow (measured: DFG 2D-1 at dt = 0.02 leaves its steady state after t = 4 and
+  starts shedding at Re = 20), while theta = 1 holds c_D steady.
+The matrices of IV and V are constant: assembled and factorised once (MUMPS), and only
+refactorised if dt changes.
 """
 import time
 from dataclasses import dataclass, field

@@ -1,0 +1,111 @@
+"""Element matrices against hand-computed values, and properties of the assembled operators."""
+import numpy as np
+import pytest
+from mpi4py import MPI
+
+from pfem2mpi import fem
+from pfem2mpi.mesh import GlobalMesh, Mesh, geometry, split
+
+# the reference triangle (0,0), (1,0), (0,1): area 1/2, grad N = (-1,-1), (1,0), (0,1)
+AREA = np.array([0.5])
+GRAD = np.array([[[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]]])
+
+
+def test_mass_reference_triangle():
+    M = fem.element_mass(AREA)[0]
+    assert np.allclose(M, np.array([[2, 1, 1], [1, 2, 1], [1, 1, 2]]) / 24)
+    assert np.allclose(fem.element_lumped_mass(AREA)[0], [1 / 6] * 3)
+
+
+def test_laplace_reference_triangle():
+    L = fem.element_laplace(AREA, GRAD)[0]
+    assert np.allclose(L, 0.5 * np.array([[2, -1, -1], [-1, 1, 0], [-1, 0, 1]]))
+
+
+def test_viscous_reference_triangle_by_hand():
+    K = fem.element_viscous(AREA, GRAD, 1.0)[0]
+    d = lambda i, a: 2 * i + a  # noqa: E731
+    # mu A [delta_ab grad Ni . grad Nj + dNi/dx_b dNj/dx_a]
+    assert K[d(0, 0), d(0, 0)] == pytest.approx(1.5)    # 0.5 (2 + 1)
+    assert K[d(0, 0), d(0, 1)] == pytest.approx(0.5)    # 0.5 (0 + 1)
+    assert K[d(1, 0), d(1, 0)] == pytest.approx(1.0)    # 0.5 (1 + 1)
+    assert K[d(1, 0), d(2, 1)] == pytest.approx(0.0)
+    assert K[d(1, 1), d(2, 0)] == pytest.approx(0.5)    # 0.5 (0 + 1*1)
+    assert K[d(2, 1), d(2, 1)] == pytest.approx(1.0)
+    assert np.allclose(K, K.T)
+    # rigid motions (translations and the rotation (-y, x)) have no viscous stress
+    x = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    for u in ([1, 0], [0, 1]):
+        assert np.allclose(K @ np.tile(u, 3), 0)
+    assert np.allclose(K @ np.stack([-x[:, 1], x[:, 0]], 1).ravel(), 0)
+    # a pure shear u = (y, x) has symmetric gradient [[0,1],[1,0]]: energy mu A 2 eps:eps = 2 * 0.5 * 2
+    u = np.stack([x[:, 1], x[:, 0]], 1).ravel()
+    assert u @ K @ u == pytest.approx(2.0)
+
+
+def test_gradient_and_divergence_reference_triangle():
+    G = fem.element_gradient(AREA, GRAD)[0]
+    C = fem.element_divergence(AREA, GRAD)[0]
+    assert G.shape == (6, 3) and C.shape == (3, 6)
+    assert G[0, 1] == pytest.approx(1 / 6)      # int N_0 dN_1/dx = A/3 * 1
+    assert G[5, 0] == pytest.approx(-1 / 6)     # int N_2 dN_0/dy
+    # p = x: G p = int N_i (1, 0)
+    p = np.array([0.0, 1.0, 0.0])
+    assert np.allclose((G @ p).reshape(3, 2), [[1 / 6, 0]] * 3)
+    # u = (x, y): div u = 2, C u = int 2 N_q = 2 A / 3
+    u = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]).ravel()
+    assert np.allclose(C @ u, 2 * 0.5 / 3)
+
+
+def test_stab_projection_reference_triangle():
+    S = fem.element_stab_projection(AREA, GRAD, np.array([2.0]))[0]
+    # Pi = (1, 0) constant: int tau dN_q/dx = tau A dN_q/dx
+    Pi = np.tile([1.0, 0.0], 3)
+    assert np.allclose(S @ Pi, 2.0 * 0.5 * GRAD[0, :, 0])
+
+
+def square_mesh(n=6):
+    x, y = np.meshgrid(np.linspace(0, 1, n + 1), np.linspace(0, 1, n + 1))
+    pts = np.stack([x.ravel(), y.ravel()], 1)
+    cells = []
+    for j in range(n):
+        for i in range(n):
+            a = j * (n + 1) + i
+            cells += [[a, a + 1, a + n + 2], [a, a + n + 2, a + n + 1]]
+    cells = np.array(cells)
+    # boundary edges, one group
+    from pfem2mpi.mesh import neighbours, EDGE
+    nbr, _ = neighbours(cells, len(pts))
+    c, k = np.nonzero(nbr < 0)
+    bedges = cells[c[:, None], EDGE[k]]
+    gm = GlobalMesh(pts, cells, bedges, np.zeros(len(bedges), dtype=np.int64), ["all"])
+    return gm
+
+
+def test_assembled_operators_serial():
+    gm = square_mesh()
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    M = fem.Triplets(m, fem.element_mass(m.area), 1, 1).petsc(MPI.COMM_SELF)
+    L = fem.Triplets(m, fem.element_laplace(m.area, m.grad), 1, 1).petsc(MPI.COMM_SELF)
+    one = M.createVecRight()
+    one.set(1.0)
+    r = M.createVecLeft()
+    M.mult(one, r)
+    assert r.sum() == pytest.approx(1.0)          # total area
+    L.mult(one, r)
+    assert np.abs(r.getArray()).max() < 1e-13      # constants in the kernel of L
+
+
+def test_elimination_keeps_symmetry_and_lifts():
+    gm = square_mesh(3)
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    t = fem.Triplets(m, fem.element_laplace(m.area, m.grad), 1, 1)
+    fixed = m.node_bnd > 0
+    A, lift = t.eliminate(fixed, fixed)
+    Ad = A.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
+    assert np.allclose(Ad, Ad.T)
+    assert np.allclose(np.diag(Ad)[fixed], 1.0)
+    assert np.allclose(Ad[fixed][:, ~fixed], 0.0)
+    full = t.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
+    Ld = lift.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
+    assert np.allclose(Ld[~fixed][:, fixed], full[~fixed][:, fixed])
