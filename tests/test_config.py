@@ -1,0 +1,83 @@
+"""Case files: defaults, overrides, and clear errors for bad keys and values."""
+import os
+
+import numpy as np
+import pytest
+
+from pfem2mpi.config import CaseError, evaluate, load_case, to_toml
+
+CASES = os.path.join(os.path.dirname(os.path.dirname(__file__)), "cases")
+
+
+def write(tmp_path, text):
+    p = tmp_path / "case.toml"
+    p.write_text(text)
+    return str(p)
+
+
+BASE = """
+[mesh]
+generator = "cavity"
+[fluid]
+density = 1.0
+viscosity = 0.01
+[time]
+dt = 0.1
+end = 1.0
+[boundary.lid]
+velocity = [1, 0]
+[boundary.walls]
+velocity = [0, 0]
+"""
+
+
+def test_shipped_cases_load():
+    for name in sorted(os.listdir(CASES)):
+        if name.endswith(".toml"):
+            case = load_case(os.path.join(CASES, name))
+            assert case["time"]["dt"] > 0
+
+
+def test_override_and_defaults(tmp_path):
+    case = load_case(write(tmp_path, BASE), ["time.dt=0.005", "particles.max_per_subelement=2",
+                                             "boundary.lid.velocity=['sin(t)', 0]"])
+    assert case["time"]["dt"] == 0.005
+    assert case["particles"]["max_per_subelement"] == 2
+    assert case["particles"]["min_per_subelement"] == 1
+    assert case["boundary"]["lid"]["velocity"] == ["sin(t)", 0]
+    # the resolved case round-trips through TOML
+    again = load_case(write(tmp_path, to_toml(case)))
+    assert again["time"] == case["time"] and again["boundary"] == case["boundary"]
+
+
+@pytest.mark.parametrize("override, message", [
+    (["time.dtt=1"], "time.dtt"),
+    (["solverr.x=1"], "solverr"),
+    (["fluid.viscosity=-1"], "fluid.viscosity"),
+    (["fluid.density=0"], "fluid.density"),
+    (["time.dt=0"], "time.dt"),
+    (["time.dt='fast'"], "time.dt"),
+    (["particles.min_per_subelement=3", "particles.max_per_subelement=2"], "min"),
+    (["particles.max_per_subelement=0"], "per sub-element"),
+    (["boundary.lid.velocity=['2*q', 0]"], "unknown name"),
+    (["boundary.lid.velocity=['2*(x', 0]"], "does not parse"),
+    (["boundary.lid.speed=1"], "speed"),
+    (["forces.boundaries=['cylinder']"], "cylinder"),
+])
+def test_bad_values_name_the_problem(tmp_path, override, message):
+    with pytest.raises(CaseError, match=message.replace("(", r"\(")):
+        load_case(write(tmp_path, BASE), override)
+
+
+def test_malformed_and_missing_files(tmp_path):
+    with pytest.raises(CaseError, match="does not exist"):
+        load_case(str(tmp_path / "missing.toml"))
+    with pytest.raises(CaseError, match="malformed TOML"):
+        load_case(write(tmp_path, "[mesh\nfile = 1"))
+
+
+def test_expressions_evaluate_on_arrays():
+    x = np.array([0.0, 0.205, 0.41])
+    v = evaluate("4*1.5*y*(0.41-y)/0.41**2", 0 * x, x, 0.0)
+    assert np.allclose(v, [0.0, 1.5, 0.0])
+    assert np.allclose(evaluate(2, x, x, 1.0), 2.0)

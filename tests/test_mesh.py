@@ -1,0 +1,78 @@
+"""Mesh reading, METIS partition and the per-rank local meshes with their ghost layer."""
+import numpy as np
+import pytest
+
+from pfem2mpi.mesh import HALO, INTERIOR, metis_partition, read_gmsh
+from pfem2mpi.parallel import RunError
+
+from conftest import local_meshes
+
+
+def test_boundary_names_and_areas(dfg_gm):
+    gm = dfg_gm
+    assert set(gm.names) == {"inlet", "outlet", "walls", "cylinder"}
+    p = gm.points[gm.cells]
+    a2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+    assert (a2 > 0).all()                                  # counter-clockwise
+    assert 0.5 * a2.sum() == pytest.approx(2.2 * 0.41 - np.pi * 0.05 ** 2, rel=2e-3)
+    inlet = gm.bedges[gm.btag == gm.names.index("inlet")]
+    assert np.allclose(gm.points[inlet][..., 0], 0.0)
+
+
+@pytest.mark.parametrize("nparts", [2, 3, 4])
+def test_metis_partition_is_balanced(dfg_gm, nparts):
+    part = metis_partition(dfg_gm.cells, len(dfg_gm.points), nparts)
+    counts = np.bincount(part)
+    assert len(counts) == nparts
+    assert counts.max() / counts.mean() < 1.1
+
+
+@pytest.mark.parametrize("nparts", [1, 2, 3])
+def test_local_meshes_cover_and_overlap(dfg_gm, nparts):
+    gm = dfg_gm
+    ms = local_meshes(gm, nparts)
+    own = np.concatenate([m.cell_gid[:m.n_own_cells] for m in ms])
+    assert np.array_equal(np.sort(own), np.arange(len(gm.cells)))       # a partition of the cells
+    owned_nodes = np.concatenate([m.node_gid[:m.n_own_nodes] for m in ms])
+    assert np.array_equal(np.sort(owned_nodes), np.arange(len(gm.points)))
+    start = 0
+    for r, m in enumerate(ms):
+        assert m.node_range == (start, start + m.n_own_nodes)              # contiguous PETSc rows
+        assert np.array_equal(m.node_gid[:m.n_own_nodes], np.arange(*m.node_range))
+        start += m.n_own_nodes
+        # local cells refer to the same mesh nodes as the global mesh
+        assert np.array_equal(m.node_mid[m.cells], gm.cells[m.cell_gid])
+        assert np.allclose(m.points, gm.points[m.node_mid])
+        # every cell touching an owned node is local (rows are assembled completely)
+        owned_mid = m.node_mid[:m.n_own_nodes]
+        touching = np.flatnonzero(np.isin(gm.cells, owned_mid).any(axis=1))
+        assert np.isin(touching, m.cell_gid).all()
+        # neighbours: -2 only from ghost cells, symmetric among local cells
+        assert not (m.nbr[:m.n_own_cells] == HALO).any()
+        c, k = np.nonzero(m.nbr >= 0)
+        assert all(c[i] in m.nbr[m.nbr[c[i], k[i]]] for i in range(0, len(c), 7))
+        assert ((m.edge_bnd >= 0) == (m.nbr == INTERIOR)).all()
+        assert (m.cell_owner[:m.n_own_cells] == r).all()
+        assert (m.cell_owner[m.n_own_cells:] != r).all()
+
+
+def test_missing_mesh_file_is_a_clear_error(tmp_path):
+    with pytest.raises(RunError, match="does not exist"):
+        read_gmsh(str(tmp_path / "nope.msh"))
+
+
+def test_mesh_without_physical_names_is_rejected(tmp_path):
+    import gmsh
+    path = str(tmp_path / "plain.msh")
+    gmsh.initialize(readConfigFiles=False)
+    gmsh.option.setNumber("General.Terminal", 0)
+    gmsh.model.add("plain")
+    gmsh.model.occ.addRectangle(0, 0, 0, 1, 1)
+    gmsh.model.occ.synchronize()
+    gmsh.option.setNumber("Mesh.MeshSizeMax", 0.3)
+    gmsh.option.setNumber("Mesh.SaveAll", 1)
+    gmsh.model.mesh.generate(2)
+    gmsh.write(path)
+    gmsh.finalize()
+    with pytest.raises(RunError, match="physical"):
+        read_gmsh(path)

@@ -1,0 +1,55 @@
+"""Validation against published numbers (data in tests/data, copied from the project's shared
+reference data with their sources):
+
+- lid-driven cavity, Re = 100: centre-line velocities against Ghia, Ghia & Shin (1982);
+- DFG 2D-1 (Schafer & Turek 1996): drag coefficient within 1% of 5.57953523384.
+"""
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from pfem2mpi.io import probe
+
+from conftest import DATA, ROOT, mpirun
+
+
+def ghia(re):
+    rows = [r for r in csv.DictReader(open(os.path.join(DATA, "ghia1982.csv"))) if r["Re"] == str(re)]
+    u = np.array([(float(r["coordinate"]), float(r["value"])) for r in rows if r["line"] == "u_vertical"])
+    v = np.array([(float(r["coordinate"]), float(r["value"])) for r in rows if r["line"] == "v_horizontal"])
+    return u, v
+
+
+def centreline_deviation(out_dir, re):
+    f = dict(np.load(os.path.join(out_dir, "fields.npz")))
+    u, v = ghia(re)
+    pu, _ = probe(f, np.stack([np.full(len(u), 0.5), u[:, 0]], 1))
+    pv, _ = probe(f, np.stack([v[:, 0], np.full(len(v), 0.5)], 1))
+    return np.abs(pu[:, 0] - u[:, 1]).max(), np.abs(pv[:, 1] - v[:, 1]).max()
+
+
+@pytest.mark.slow
+def test_cavity_re100_against_ghia(tmp_path):
+    r = mpirun(2, [os.path.join(ROOT, "cases", "cavity_re100.toml"), "--out", str(tmp_path), "--quiet"],
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-3000:]
+    du, dv = centreline_deviation(tmp_path, 100)
+    print(f"cavity Re 100: max |u - Ghia| = {du:.4f}, max |v - Ghia| = {dv:.4f}")
+    assert du < 0.03
+    assert dv < 0.03
+
+
+@pytest.mark.slow
+def test_dfg_2d1_drag_within_one_percent(tmp_path):
+    r = mpirun(2, [os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--out", str(tmp_path), "--quiet"],
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    ref = json.load(open(os.path.join(DATA, "schafer_turek_2d1_2d2.json")))["2D-1_reference"]
+    cd = s["forces"]["cylinder"]["cd_mean"]
+    print(f"DFG 2D-1: cd = {cd:.5f} (reference {ref['c_D']}), max CFL {s['cfl_max']:.2f}")
+    assert abs(cd - ref["c_D"]) / ref["c_D"] < 0.01
+    assert s["cfl_max"] > 1.0   # large steps, not an explicit-scheme time step
