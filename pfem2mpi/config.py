@@ -42,7 +42,7 @@ SCHEMA = {
         "substep_courant": (float, 0.25),   # sub-step length as a fraction of the cell size
         "max_substeps": (int, 50),
         "projection": (str, "linear"),     # shadow-region fit: "linear" (exact for linear fields) or "mean"
-        "pic_fraction": (float, 1.0),      # 1: reset to the nodal field (PIC); 0: the paper's FLIP-style update
+        "pic_fraction": (float, 0.1),      # blend of PIC (1: reset to the nodal field) into the paper's FLIP-style update (0)
     },
     "solver": {
         "theta_viscous": (float, 1.0),    # implicit viscous increment [M + theta dt K] (paper: 1/2, see solver.py)

@@ -154,6 +154,10 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
                 continue
             if r == HIT_WALL:
                 px, py = _clamp(bary, points, cells, cn, px, py, lam)
+                _lam(bary, cn, px, py, lam)
+                _interp(V, cells, cn, lam, u)
+                v[p, 0] = u[0]
+                v[p, 1] = u[1]
             c = cn
             st = ACTIVE
         while nsub[p] > 0:
@@ -193,7 +197,14 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
                 px, py, c = nx, ny, cn
                 break
             if r == HIT_WALL:
+                # the discrete V^n is tangent to walls only at nodes: a particle pushed into a
+                # wall is held at the wall and takes the local velocity, so it cannot carry
+                # momentum into the wall (which the projection would turn into spurious forcing)
                 nx, ny = _clamp(bary, points, cells, cn, nx, ny, lam)
+                _lam(bary, cn, nx, ny, lam)
+                _interp(V, cells, cn, lam, u)
+                v[p, 0] = u[0]
+                v[p, 1] = u[1]
             px, py, c = nx, ny, cn
         if st == ACTIVE:
             st = DONE if c < n_own_cells else MIGRATE
