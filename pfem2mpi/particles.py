@@ -45,84 +45,84 @@ class Particles:
             setattr(self, k, np.concatenate([getattr(self, k), getattr(other, k)]))
 
     def sort(self):
-        """Order by id (makes reductions over particles independent of arrival order)."""
-        self.keep(np.argsort(self.pid, kind="stable"))
+        """Order by cell, then id: memory locality for the kernels, and reductions over particles
+        that do not depend on the order in which migrated particles arrived."""
+        self.keep(np.lexsort((self.pid, self.cell)))
 
 
 # ----------------------------------------------------------------------------- numba kernels
 @njit(cache=True, inline="always")
-def _lam(bary, c, x, y, lam):
-    for k in range(3):
-        lam[k] = bary[c, k, 0] + bary[c, k, 1] * x + bary[c, k, 2] * y
+def _lam(bary, c, x, y):
+    """Barycentric coordinates of (x, y) in cell c."""
+    return (bary[c, 0, 0] + bary[c, 0, 1] * x + bary[c, 0, 2] * y,
+            bary[c, 1, 0] + bary[c, 1, 1] * x + bary[c, 1, 2] * y,
+            bary[c, 2, 0] + bary[c, 2, 1] * x + bary[c, 2, 2] * y)
 
 
-@njit(cache=True)
-def walk(c, x, y, bary, nbr, edge_kind, lam):
+@njit(cache=True, inline="always")
+def _interp(f, cells, c, l0, l1, l2):
+    """P1 interpolation of the nodal field f (n, 2) in cell c."""
+    i, j, k = cells[c, 0], cells[c, 1], cells[c, 2]
+    return (l0 * f[i, 0] + l1 * f[j, 0] + l2 * f[k, 0],
+            l0 * f[i, 1] + l1 * f[j, 1] + l2 * f[k, 1])
+
+
+@njit(cache=True, inline="always")
+def walk(c, x, y, bary, nbr, edge_kind):
     """Walk from cell c towards (x, y) across the edge of most negative barycentric coordinate.
 
-    Returns (result, cell): FOUND and the containing cell; HIT_WALL / HIT_OPEN and the last cell
-    when the point lies beyond a wall / open boundary edge; HIT_HALO and the last local cell when
-    the walk leaves this rank's cells.
+    Returns (result, cell, l0, l1, l2): FOUND with the containing cell and the coordinates there;
+    HIT_WALL / HIT_OPEN and the last cell when the point lies beyond a wall / open boundary
+    edge; HIT_HALO and the last local cell when the walk leaves this rank's cells.
     """
     for _ in range(MAX_WALK):
-        _lam(bary, c, x, y, lam)
+        l0, l1, l2 = _lam(bary, c, x, y)
         k = 0
-        if lam[1] < lam[k]:
-            k = 1
-        if lam[2] < lam[k]:
-            k = 2
-        if lam[k] >= -1e-12:
-            return FOUND, c
+        m = l0
+        if l1 < m:
+            k, m = 1, l1
+        if l2 < m:
+            k, m = 2, l2
+        if m >= -1e-12:
+            return FOUND, c, l0, l1, l2
         nb = nbr[c, k]
         if nb >= 0:
             c = nb
         elif nb == -1:
-            return (HIT_OPEN if edge_kind[c, k] == 1 else HIT_WALL), c
+            return (HIT_OPEN if edge_kind[c, k] == 1 else HIT_WALL), c, l0, l1, l2
         else:
-            return HIT_HALO, c
-    return HIT_WALL, c
+            return HIT_HALO, c, l0, l1, l2
+    l0, l1, l2 = _lam(bary, c, x, y)
+    return HIT_WALL, c, l0, l1, l2
 
 
 @njit(cache=True, inline="always")
-def _clamp(bary, points, cells, c, x, y, lam):
-    """The point of cell c nearest in barycentric terms to (x, y): clip lambda >= 1e-6."""
-    _lam(bary, c, x, y, lam)
-    s = 0.0
-    for k in range(3):
-        lam[k] = max(lam[k], 1e-6)
-        s += lam[k]
-    px = 0.0
-    py = 0.0
-    for k in range(3):
-        px += lam[k] / s * points[cells[c, k], 0]
-        py += lam[k] / s * points[cells[c, k], 1]
-    return px, py
-
-
-@njit(cache=True, inline="always")
-def _interp(f, cells, c, lam, out):
-    for a in range(2):
-        out[a] = (lam[0] * f[cells[c, 0], a] + lam[1] * f[cells[c, 1], a]
-                  + lam[2] * f[cells[c, 2], a])
+def _clamp(points, cells, c, l0, l1, l2):
+    """The point of cell c with coordinates clipped to >= 1e-6 and renormalised (a point beyond
+    a wall is brought back just inside); returns (x, y, l0, l1, l2)."""
+    l0, l1, l2 = max(l0, 1e-6), max(l1, 1e-6), max(l2, 1e-6)
+    s = l0 + l1 + l2
+    l0, l1, l2 = l0 / s, l1 / s, l2 / s
+    i, j, k = cells[c, 0], cells[c, 1], cells[c, 2]
+    return (l0 * points[i, 0] + l1 * points[j, 0] + l2 * points[k, 0],
+            l0 * points[i, 1] + l1 * points[j, 1] + l2 * points[k, 1], l0, l1, l2)
 
 
 @njit(cache=True)
 def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts):
     """Sub-steps per particle from its local Courant number |V| dt / h."""
-    lam = np.empty(3)
-    u = np.empty(2)
     for p in range(len(cell)):
         c = cell[p]
-        _lam(bary, c, x[p, 0], x[p, 1], lam)
-        _interp(V, cells, c, lam, u)
-        cfl = np.sqrt(u[0] ** 2 + u[1] ** 2) * dt / h[c]
+        l0, l1, l2 = _lam(bary, c, x[p, 0], x[p, 1])
+        ux, uy = _interp(V, cells, c, l0, l1, l2)
+        cfl = np.sqrt(ux * ux + uy * uy) * dt / h[c]
         n = int(np.ceil(cfl / courant))
         n = min(max(n, 1), max_sub)
         nsub[p] = n
         dts[p] = dt / n
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=True)
 def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
     """X-IVAS (paper eq. 2.7): move along the streamlines of V^n and integrate the nodal
     acceleration A^n = (g - Pi)^n / rho + b along the same path, with midpoint sub-steps.
@@ -130,12 +130,12 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
     Works on particles with status ACTIVE or UNLOCATED; leaves each DONE (in an owned cell),
     MIGRATE (in a ghost cell: the owner continues from the same state), UNLOCATED (its new
     position lies beyond this rank's cells: the owner of `cell` finishes the location) or OUTFLOW.
+    A particle pushed into a wall is held just inside it and takes the local velocity: the
+    discrete V^n is tangent to walls only at the nodes, and momentum carried into a wall would
+    come back through the projection as a spurious force.
     Returns the number of sub-steps taken and of halo overruns (a midpoint beyond the ghost layer,
     integrated with an Euler sub-step instead).
     """
-    lam = np.empty(3)
-    u = np.empty(2)
-    a = np.empty(2)
     taken = 0
     overruns = 0
     for p in range(len(cell)):
@@ -144,49 +144,48 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
             continue
         c = cell[p]
         px, py = x[p, 0], x[p, 1]
+        vx, vy = v[p, 0], v[p, 1]
         if st == UNLOCATED:
-            r, cn = walk(c, px, py, bary, nbr, edge_kind, lam)
+            r, c, l0, l1, l2 = walk(c, px, py, bary, nbr, edge_kind)
             if r == HIT_OPEN:
                 status[p] = OUTFLOW
                 continue
             if r == HIT_HALO:
-                cell[p] = cn
+                cell[p] = c
                 continue
             if r == HIT_WALL:
-                px, py = _clamp(bary, points, cells, cn, px, py, lam)
-                _lam(bary, cn, px, py, lam)
-                _interp(V, cells, cn, lam, u)
-                v[p, 0] = u[0]
-                v[p, 1] = u[1]
-            c = cn
+                px, py, l0, l1, l2 = _clamp(points, cells, c, l0, l1, l2)
+                vx, vy = _interp(V, cells, c, l0, l1, l2)
             st = ACTIVE
-        while nsub[p] > 0:
-            hs = dts[p]
-            _lam(bary, c, px, py, lam)
-            _interp(V, cells, c, lam, u)
-            mx = px + 0.5 * hs * u[0]
-            my = py + 0.5 * hs * u[1]
-            r, cm = walk(c, mx, my, bary, nbr, edge_kind, lam)
+        else:
+            l0, l1, l2 = _lam(bary, c, px, py)
+        n_left = nsub[p]
+        hs = dts[p]
+        while n_left > 0:
+            # (l0, l1, l2) are the coordinates of (px, py) in c
+            ux, uy = _interp(V, cells, c, l0, l1, l2)
+            mx = px + 0.5 * hs * ux
+            my = py + 0.5 * hs * uy
+            r, cm, m0, m1, m2 = walk(c, mx, my, bary, nbr, edge_kind)
             if r == HIT_HALO:
                 if c >= n_own_cells:
                     st = MIGRATE
                     break
                 overruns += 1
-                mx, my, cm = px, py, c
+                cm, m0, m1, m2 = c, l0, l1, l2
             elif r != FOUND:
-                mx, my = _clamp(bary, points, cells, cm, mx, my, lam)
-            _lam(bary, cm, mx, my, lam)
-            _interp(V, cells, cm, lam, u)
-            _interp(A, cells, cm, lam, a)
-            nx = px + hs * u[0]
-            ny = py + hs * u[1]
-            r, cn = walk(c, nx, ny, bary, nbr, edge_kind, lam)
+                mx, my, m0, m1, m2 = _clamp(points, cells, cm, m0, m1, m2)
+            ux, uy = _interp(V, cells, cm, m0, m1, m2)
+            ax, ay = _interp(A, cells, cm, m0, m1, m2)
+            nx = px + hs * ux
+            ny = py + hs * uy
+            r, cn, n0, n1, n2 = walk(c, nx, ny, bary, nbr, edge_kind)
             if r == HIT_HALO and c >= n_own_cells:
                 st = MIGRATE
                 break
-            v[p, 0] += hs * a[0]
-            v[p, 1] += hs * a[1]
-            nsub[p] -= 1
+            vx += hs * ax
+            vy += hs * ay
+            n_left -= 1
             taken += 1
             if r == HIT_OPEN:
                 st = OUTFLOW
@@ -197,35 +196,32 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
                 px, py, c = nx, ny, cn
                 break
             if r == HIT_WALL:
-                # the discrete V^n is tangent to walls only at nodes: a particle pushed into a
-                # wall is held at the wall and takes the local velocity, so it cannot carry
-                # momentum into the wall (which the projection would turn into spurious forcing)
-                nx, ny = _clamp(bary, points, cells, cn, nx, ny, lam)
-                _lam(bary, cn, nx, ny, lam)
-                _interp(V, cells, cn, lam, u)
-                v[p, 0] = u[0]
-                v[p, 1] = u[1]
+                nx, ny, n0, n1, n2 = _clamp(points, cells, cn, n0, n1, n2)
+                vx, vy = _interp(V, cells, cn, n0, n1, n2)
             px, py, c = nx, ny, cn
+            l0, l1, l2 = n0, n1, n2
         if st == ACTIVE:
             st = DONE if c < n_own_cells else MIGRATE
         status[p] = st
         cell[p] = c
+        nsub[p] = n_left
         x[p, 0] = px
         x[p, 1] = py
+        v[p, 0] = vx
+        v[p, 1] = vy
     return taken, overruns
 
 
 @njit(cache=True)
 def subelement(x, cell, bary):
     """Sub-element (0, 1, 2: the vertex with the largest barycentric coordinate) of each particle."""
-    lam = np.empty(3)
     out = np.empty(len(cell), dtype=np.int64)
     for p in range(len(cell)):
-        _lam(bary, cell[p], x[p, 0], x[p, 1], lam)
+        l0, l1, l2 = _lam(bary, cell[p], x[p, 0], x[p, 1])
         k = 0
-        if lam[1] > lam[k]:
+        if l1 > l0:
             k = 1
-        if lam[2] > lam[k]:
+        if l2 > max(l0, l1):
             k = 2
         out[p] = k
     return out
@@ -234,13 +230,9 @@ def subelement(x, cell, bary):
 @njit(cache=True)
 def interpolate(f, x, cell, cells, bary, out):
     """out[p] = P1 interpolation of the nodal field f (nl, 2) at particle p."""
-    lam = np.empty(3)
-    u = np.empty(2)
     for p in range(len(cell)):
-        _lam(bary, cell[p], x[p, 0], x[p, 1], lam)
-        _interp(f, cells, cell[p], lam, u)
-        out[p, 0] = u[0]
-        out[p, 1] = u[1]
+        l0, l1, l2 = _lam(bary, cell[p], x[p, 0], x[p, 1])
+        out[p, 0], out[p, 1] = _interp(f, cells, cell[p], l0, l1, l2)
 
 
 # ---------------------------------------------------------------------------- seeding

@@ -21,22 +21,22 @@ def brute_force_cell(m, x):
 def test_walk_finds_the_containing_cell(cavity):
     m = cavity
     rng = np.random.default_rng(1)
-    lam = np.empty(3)
     kind = np.where(m.edge_bnd >= 0, WALL, -1)
     for x in rng.uniform(0.001, 0.999, size=(300, 2)):
         start = int(rng.integers(m.n_own_cells))
-        r, c = P.walk(start, x[0], x[1], m.bary, m.nbr, kind, lam)
+        r, c, l0, l1, l2 = P.walk(start, x[0], x[1], m.bary, m.nbr, kind)
         assert r == P.FOUND
         assert c in brute_force_cell(m, x)
+        assert l0 + l1 + l2 == pytest.approx(1.0)
+        assert np.allclose(np.array([l0, l1, l2]) @ m.points[m.cells[c]], x)
 
 
 def test_walk_reports_walls_and_open_boundaries(cavity):
     m = cavity
-    lam = np.empty(3)
     wall = np.where(m.edge_bnd >= 0, WALL, -1)
     opn = np.where(m.edge_bnd >= 0, OPEN, -1)
-    assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, wall, lam)[0] == P.HIT_WALL
-    assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, opn, lam)[0] == P.HIT_OPEN
+    assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, wall)[0] == P.HIT_WALL
+    assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, opn)[0] == P.HIT_OPEN
 
 
 def test_subelement_is_the_vertex_region(cavity):
