@@ -6,6 +6,8 @@ cell reached continues the walk).  Messages carry mesh (global) cell ids and glo
 ids, so nothing depends on either side's local numbering.  Rounds repeat, hop after hop, until a
 global count of particles in flight is zero.
 """
+import time
+
 import numpy as np
 from mpi4py import MPI
 
@@ -27,6 +29,7 @@ class Migrator:
         self._sorted = mesh.cell_gid[self._order]
         self.sent_total = 0
         self.rounds_total = 0
+        self.seconds = 0.0       # time spent in exchanges (and waiting for other ranks)
 
     def local_cell(self, gcell):
         pos = np.searchsorted(self._sorted, gcell)
@@ -82,9 +85,12 @@ class Migrator:
         rounds = 0
         while True:
             integrate(parts)
+            t0 = time.perf_counter()
             sent = self.exchange(parts)
             rounds += 1
-            if self.comm.allreduce(sent, op=MPI.SUM) == 0:
+            done = self.comm.allreduce(sent, op=MPI.SUM) == 0
+            self.seconds += time.perf_counter() - t0
+            if done:
                 break
             if rounds > 1000:
                 raise RunError("particle migration did not settle after 1000 rounds")

@@ -239,7 +239,6 @@ class Solver:
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
                        parts.nsub, parts.dts)
             parts.status[:] = P.ACTIVE
-            mig_time = [0.0]
 
             def integrate(pp):
                 taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, s.V.a,
@@ -248,13 +247,12 @@ class Solver:
                 self.counters.substeps += taken
                 self.counters.overruns += over
 
-            t0 = time.perf_counter()
             self.migrator.run(parts, integrate)
             out = parts.status == P.OUTFLOW
             s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
             parts.keep(~out)
-            mig_time[0] = time.perf_counter() - t0
-        parts.sort()
+            parts.sort()
+        self.counters.seconds["II_migration"] = self.migrator.seconds
 
         with T("III_projection"):
             Vn_at = np.empty_like(parts.v)
