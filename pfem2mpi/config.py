@@ -47,6 +47,7 @@ SCHEMA = {
     "solver": {
         "theta_viscous": (float, 1.0),    # implicit viscous increment [M + theta dt K] (paper: 1/2, see solver.py)
         "theta_pressure": (float, 1.0),   # pressure increment [theta dt L + S] (paper: 1/2, see solver.py)
+        "streamline_extrapolation": (float, 0.5),  # particles follow V^n + e (V^n - V^{n-1}); 0: paper
         "petsc_options": (dict, {}),
     },
     "initial": {
@@ -180,6 +181,8 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: particles.projection = {p['projection']!r}: expected 'linear' or 'mean'")
     if not 0 < p["substep_courant"] <= 1:
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
+    if not 0 <= case["solver"]["streamline_extrapolation"] <= 1:
+        raise CaseError(f"{source}: solver.streamline_extrapolation must be in [0, 1]")
     for k in ("theta_viscous", "theta_pressure"):
         if not 0 < case["solver"][k] <= 1:
             raise CaseError(f"{source}: solver.{k} = {case['solver'][k]}: must be in (0, 1]")

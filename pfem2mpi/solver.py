@@ -7,7 +7,8 @@ Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
   S, S_Pi  pressure stabilisation int tau grad q . (grad p - Pi), Pi the projected grad p
 
   I    a^n = M_L^-1 (-K V^n - G p^n) / rho  (= (g - Pi)^n / rho); at Dirichlet nodes dV_D/dt
-  II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS)
+  II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS);
+       by default V and a are extrapolated to t^{n+1/2} (V^n + e (V^n - V^{n-1}), e = 1/2)
   III  the particle increments v_p - V^n(x_p) are projected to the nodes:  dV^
   IV   [rho M + theta dt K] dV = rho M dV^             (implicit viscous correction)
        V~ = V^n + dV
@@ -26,6 +27,9 @@ theta = 1 for both, because with 1/2
 - the viscous increment, explicit along the particle paths and implicit at the nodes, lets a
   slow instability grow (measured: DFG 2D-1 at dt = 0.02 leaves its steady state after t = 4 and
   starts shedding at Re = 20), while theta = 1 holds c_D steady.
+The streamline extrapolation (solver.streamline_extrapolation, 0 = the paper's V^n) makes the
+trajectories and the acceleration integral second order in time; measured on DFG 2D-2 at
+dt = 0.005 (max CFL 3.7): c_L max 1.35 -> 1.06, c_D max 3.33 -> 3.24, St 0.295 -> 0.302.
 The matrices of IV and V are constant: assembled and factorised once (MUMPS), and only
 refactorised if dt changes.
 """
@@ -128,6 +132,8 @@ class State:
     parts: P.Particles
     t: float = 0.0
     step: int = 0
+    V_prev: np.ndarray = None   # V^{n-1} and a^{n-1} (local nodes): streamline extrapolation
+    A_prev: np.ndarray = None
     seeded: int = 0        # particle balance: seeded - outflow - deleted = alive (global sums)
     outflow: int = 0
     deleted: int = 0
@@ -174,6 +180,7 @@ class Solver:
         self.mu = case["fluid"]["viscosity"]
         self.theta = case["solver"]["theta_pressure"]
         self.pc = case["particles"]
+        self.extrapolation = case["solver"]["streamline_extrapolation"]
         self.bc = setup_bc(mesh, case)
         self.dt = case["time"]["dt"]
         self.ops = build_operators(mesh, self.bc, case, self.dt)
@@ -233,16 +240,25 @@ class Solver:
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
             self.A.update()
 
+        # fields the particles follow: V^n and a^n, or extrapolated to t^{n+1/2}
+        e = self.extrapolation
+        if e and s.V_prev is not None:
+            Vs = (1.0 + e) * s.V.a - e * s.V_prev
+            As = (1.0 + e) * self.A.a - e * s.A_prev
+        else:
+            Vs, As = s.V.a, self.A.a
+        s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
+
         parts = s.parts
         with T("II_streamlines"):
-            P.substeps(parts.x, parts.cell, s.V.a, dt, self.pc["substep_courant"],
+            P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
                        parts.nsub, parts.dts)
             parts.status[:] = P.ACTIVE
 
             def integrate(pp):
-                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, s.V.a,
-                                       self.A.a, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
+                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
+                                       As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
                                        bc.edge_kind, mesh.n_own_cells)
                 self.counters.substeps += taken
                 self.counters.overruns += over
