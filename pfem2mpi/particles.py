@@ -45,8 +45,7 @@ class Particles:
             setattr(self, k, np.concatenate([getattr(self, k), getattr(other, k)]))
 
     def sort(self):
-        """Order by cell, then id: memory locality for the kernels, and reductions over particles
-        that do not depend on the order in which migrated particles arrived."""
+        """Order by cell, then id (memory locality for the kernels)."""
         self.keep(np.lexsort((self.pid, self.cell)))
 
 

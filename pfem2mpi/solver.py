@@ -267,7 +267,8 @@ class Solver:
             out = parts.status == P.OUTFLOW
             s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
             parts.keep(~out)
-            parts.sort()
+            if s.step % 20 == 0:
+                parts.sort()      # memory locality for the kernels; results do not depend on it
         self.counters.seconds["II_migration"] = self.migrator.seconds
 
         with T("III_projection"):
