@@ -177,6 +177,12 @@ def validate(raw, source="<case>"):
     if not p["min_per_subelement"] <= p["initial_per_subelement"] <= p["max_per_subelement"]:
         raise CaseError(f"{source}: particles.initial_per_subelement = {p['initial_per_subelement']}"
                         f" must lie between min and max per sub-element")
+    if p["max_substeps"] < 1:
+        raise CaseError(f"{source}: particles.max_substeps = {p['max_substeps']}: must be >= 1")
+    if not 0 <= p["pic_fraction"] <= 1:
+        raise CaseError(f"{source}: particles.pic_fraction = {p['pic_fraction']}: must be in [0, 1]")
+    if case["output"]["progress_every"] < 1:
+        raise CaseError(f"{source}: output.progress_every must be >= 1")
     if p["projection"] not in ("linear", "mean"):
         raise CaseError(f"{source}: particles.projection = {p['projection']!r}: expected 'linear' or 'mean'")
     if not 0 < p["substep_courant"] <= 1:

@@ -14,6 +14,9 @@ from mpi4py import MPI
 from .particles import ACTIVE, MIGRATE, UNLOCATED, Particles
 from .parallel import RunError
 
+# Errors found on one rank only are RuntimeErrors (not RunError, which every rank raises
+# together): the excepthook installed by the CLI then aborts all ranks instead of hanging.
+
 WIRE = np.dtype([("x", "f8", 2), ("v", "f8", 2), ("dts", "f8"), ("pid", "i8"), ("gcell", "i8"),
                  ("nsub", "i8"), ("status", "i8")])
 
@@ -36,7 +39,7 @@ class Migrator:
         pos = np.minimum(pos, len(self._sorted) - 1)
         if not (self._sorted[pos] == gcell).all():
             bad = gcell[self._sorted[pos] != gcell][0]
-            raise RunError(f"rank {self.comm.rank} received a particle in mesh cell {bad}, "
+            raise RuntimeError(f"rank {self.comm.rank} received a particle in mesh cell {bad}, "
                            "which is not in its local mesh")
         return self._order[pos]
 
@@ -47,7 +50,7 @@ class Migrator:
         idx = np.flatnonzero(go)
         dest = mesh.cell_owner[parts.cell[idx]]
         if len(idx) and not np.isin(dest, self.nbrs).all():
-            raise RunError(f"rank {self.comm.rank}: particle bound for rank "
+            raise RuntimeError(f"rank {self.comm.rank}: particle bound for rank "
                            f"{dest[~np.isin(dest, self.nbrs)][0]}, not a neighbour")
         out = np.empty(len(idx), dtype=WIRE)
         out["x"], out["v"], out["dts"] = parts.x[idx], parts.v[idx], parts.dts[idx]

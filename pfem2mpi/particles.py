@@ -85,6 +85,15 @@ def walk(c, x, y, bary, nbr, edge_kind):
         if m >= -1e-12:
             return FOUND, c, l0, l1, l2
         nb = nbr[c, k]
+        if nb == -1:
+            # a boundary edge; next to a re-entrant corner the point may still lie beyond
+            # another negative edge that has a neighbour: walk there instead
+            best = 0.0
+            for j in range(3):
+                lj = l0 if j == 0 else (l1 if j == 1 else l2)
+                if j != k and lj < -1e-12 and nbr[c, j] != -1 and lj < best:
+                    best, k = lj, j
+            nb = nbr[c, k]
         if nb >= 0:
             c = nb
         elif nb == -1:
@@ -123,8 +132,9 @@ def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts
 
 @njit(cache=True, fastmath=True)
 def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
-    """X-IVAS (paper eq. 2.7): move along the streamlines of V^n and integrate the nodal
-    acceleration A^n = (g - Pi)^n / rho + b along the same path, with midpoint sub-steps.
+    """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
+    acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
+    step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
 
     Works on particles with status ACTIVE or UNLOCATED; leaves each DONE (in an owned cell),
     MIGRATE (in a ghost cell: the owner continues from the same state), UNLOCATED (its new

@@ -30,8 +30,8 @@ theta = 1 for both, because with 1/2
 The streamline extrapolation (solver.streamline_extrapolation, 0 = the paper's V^n) makes the
 trajectories and the acceleration integral second order in time; measured on DFG 2D-2 at
 dt = 0.005 (max CFL 3.7): c_L max 1.35 -> 1.06, c_D max 3.33 -> 3.24, St 0.295 -> 0.302.
-The matrices of IV and V are constant: assembled and factorised once (MUMPS), and only
-refactorised if dt changes.
+The matrices of IV and V are constant: assembled and factorised once (MUMPS) per run (dt is
+fixed during a run).
 """
 import time
 from dataclasses import dataclass, field
@@ -115,7 +115,8 @@ def build_operators(mesh, bc, case, dt):
     Ap, p_lift = T(mesh, th_p * dt * Le + tau[:, None, None] * Le, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
     for k, v in case["solver"]["petsc_options"].items():
-        opts.setValue(k, v)
+        if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
+            opts.setValue(k.lstrip("-"), v)
     ksp_v = fem.lu_solver(comm, Av.petsc(comm), "vel_")
     ksp_p = fem.lu_solver(comm, Ap.petsc(comm), "p_")
 

@@ -115,3 +115,20 @@ def test_reseed_bounds_counts_and_keeps_ids_unique(cavity):
     assert len(np.unique(parts.pid)) == len(parts)
     # the survivors are the smallest ids of each sub-element
     assert np.all(parts.pid % 3 <= 1)
+
+
+def test_walk_around_a_reentrant_corner():
+    """A point beyond a wall edge *and* beyond an interior edge is found across the interior one."""
+    from mpi4py import MPI
+    from pfem2mpi.mesh import GlobalMesh, Mesh, geometry, split
+    pts = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [2.0, -0.8]])
+    cells = np.array([[0, 1, 2], [1, 3, 2]])
+    bedges = np.array([[0, 1], [1, 3], [3, 2], [2, 0]])
+    gm = GlobalMesh(pts, cells, bedges, np.zeros(4, dtype=np.int64), ["wall"])
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    kind = np.where(m.edge_bnd >= 0, WALL, -1)
+    a = int(np.flatnonzero(m.cell_gid == 0)[0])
+    r, c, l0, l1, l2 = P.walk(a, 1.1, -0.06, m.bary, m.nbr, kind)
+    assert r == P.FOUND
+    assert m.cell_gid[c] == 1
+    assert min(l0, l1, l2) >= 0
