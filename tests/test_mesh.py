@@ -76,3 +76,25 @@ def test_mesh_without_physical_names_is_rejected(tmp_path):
     gmsh.finalize()
     with pytest.raises(RunError, match="physical"):
         read_gmsh(path)
+
+
+@pytest.mark.parametrize("version", [2.2, 4.1])
+def test_msh_versions_keep_boundary_names(tmp_path, version):
+    """gmsh 2.2 and 4.1 files give the same mesh and the same named boundaries."""
+    import gmsh
+    from pfem2mpi import geometry
+    src = str(tmp_path / "cav.msh")
+    geometry.generate("cavity", {"size": 0.2}, src)
+    out = str(tmp_path / f"cav-{version}.msh")
+    gmsh.initialize(readConfigFiles=False)
+    gmsh.option.setNumber("General.Terminal", 0)
+    gmsh.open(src)
+    gmsh.option.setNumber("Mesh.MshFileVersion", version)
+    gmsh.write(out)
+    gmsh.finalize()
+    a, b = read_gmsh(src), read_gmsh(out)
+    assert open(out).read().splitlines()[1].startswith(str(version))
+    assert sorted(b.names) == ["lid", "walls"]
+    assert len(b.cells) == len(a.cells) and np.allclose(np.sort(b.points, 0), np.sort(a.points, 0))
+    lid = b.bedges[b.btag == b.names.index("lid")]
+    assert np.allclose(b.points[lid][..., 1], 1.0)

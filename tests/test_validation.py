@@ -1,7 +1,7 @@
 """Validation against published numbers (data in tests/data, copied from the project's shared
 reference data with their sources):
 
-- lid-driven cavity, Re = 100: centre-line velocities against Ghia, Ghia & Shin (1982);
+- lid-driven cavity, Re = 100 and 1000: centre-line velocities against Ghia, Ghia & Shin (1982);
 - DFG 2D-1 (Schafer & Turek 1996): drag coefficient within 1% of 5.57953523384.
 """
 import csv
@@ -31,15 +31,19 @@ def centreline_deviation(out_dir, re):
     return np.abs(pu[:, 0] - u[:, 1]).max(), np.abs(pv[:, 1] - v[:, 1]).max()
 
 
+# measured (2 ranks): Re 100: 0.0053 / 0.0092; Re 1000: 0.0041 / 0.0170 (max |u|, |v| deviation)
 @pytest.mark.slow
-def test_cavity_re100_against_ghia(tmp_path):
-    r = mpirun(2, [os.path.join(ROOT, "cases", "cavity_re100.toml"), "--out", str(tmp_path), "--quiet"],
-               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
+@pytest.mark.parametrize("re, u_tol, v_tol", [(100, 0.008, 0.012), (1000, 0.008, 0.022)])
+def test_cavity_against_ghia(tmp_path, re, u_tol, v_tol):
+    r = mpirun(2, [os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", str(tmp_path), "--quiet"],
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")}, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
-    du, dv = centreline_deviation(tmp_path, 100)
-    print(f"cavity Re 100: max |u - Ghia| = {du:.4f}, max |v - Ghia| = {dv:.4f}")
-    assert du < 0.03
-    assert dv < 0.03
+    du, dv = centreline_deviation(tmp_path, re)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    print(f"cavity Re {re}: max |u - Ghia| = {du:.4f}, max |v - Ghia| = {dv:.4f}, max CFL {s['cfl_max']:.2f}")
+    assert du < u_tol
+    assert dv < v_tol
+    assert s["cfl_max"] > 2.0
 
 
 @pytest.mark.slow
