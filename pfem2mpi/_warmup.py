@@ -25,4 +25,7 @@ def run():
     P.subelement(parts.x, parts.cell, m.bary)
     mom = np.zeros((4, NMOM))
     moments(parts.x, parts.v - out, parts.cell, m.cells, m.bary, m.points, mom)
-    fit(mom[:2], V[:2], out[:2], 1e-3)
+    fit(mom, V, np.empty_like(V), 1e-3)
+    nodes = np.arange(4)
+    P.backtrack(nodes, np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, m.points, m.cells, m.bary,
+                m.nbr, kind, np.ones(4), np.zeros((4, 2)))

@@ -301,3 +301,53 @@ def reseed(mesh, parts, pmin, pmax, step, V):
 def initial_particles(mesh, per_sub, V):
     need = np.full((mesh.n_own_cells, 3), per_sub, dtype=np.int64)
     return seed(mesh, need, 0, np.zeros_like(need), V)
+
+
+@njit(cache=True)
+def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
+              node_h, out):
+    """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
+    backwards from the node for dt (midpoint sub-steps) and set out[i] = V(x_d) - V(x_i) plus
+    the acceleration integrated along the path, i.e. the increment a particle arriving at the node
+    would have brought.  Returns the number of nodes whose path left this rank's cells (those
+    keep the value already in out)."""
+    failed = 0
+    for q in range(len(nodes)):
+        i = nodes[q]
+        c = node_cell[i]
+        px, py = points[i, 0], points[i, 1]
+        l0, l1, l2 = _lam(bary, c, px, py)
+        u0x, u0y = _interp(V, cells, c, l0, l1, l2)
+        n = int(np.ceil(np.sqrt(u0x * u0x + u0y * u0y) * dt / (courant * node_h[i])))
+        n = min(max(n, 1), max_sub)
+        hs = dt / n
+        gx, gy = 0.0, 0.0
+        ok = True
+        for _ in range(n):
+            ux, uy = _interp(V, cells, c, l0, l1, l2)
+            mx, my = px - 0.5 * hs * ux, py - 0.5 * hs * uy
+            r, cm, m0, m1, m2 = walk(c, mx, my, bary, nbr, edge_kind)
+            if r == HIT_HALO:
+                ok = False
+                break
+            if r != FOUND:
+                mx, my, m0, m1, m2 = _clamp(points, cells, cm, m0, m1, m2)
+            ux, uy = _interp(V, cells, cm, m0, m1, m2)
+            ax, ay = _interp(A, cells, cm, m0, m1, m2)
+            gx += hs * ax
+            gy += hs * ay
+            nx, ny = px - hs * ux, py - hs * uy
+            r, cn, n0, n1, n2 = walk(c, nx, ny, bary, nbr, edge_kind)
+            if r == HIT_HALO:
+                ok = False
+                break
+            if r != FOUND:
+                nx, ny, n0, n1, n2 = _clamp(points, cells, cn, n0, n1, n2)
+            px, py, c, l0, l1, l2 = nx, ny, cn, n0, n1, n2
+        if not ok:
+            failed += 1
+            continue
+        vx, vy = _interp(V, cells, c, l0, l1, l2)
+        out[i, 0] = vx + gx - u0x
+        out[i, 1] = vy + gy - u0y
+    return failed

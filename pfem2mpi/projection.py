@@ -7,8 +7,9 @@ function at the particle) and keep a: a linear particle field is projected exact
 particles cannot support a linear fit (fewer than three or nearly collinear, e.g. at a corner)
 the weighted mean is used.  Particle moments are summed over ranks before the fit.
 
-A node no particle reaches gets the value `fallback` given by the caller (the solver passes
-dt * a^n, i.e. V^n advanced by its acceleration only).
+A node no particle reaches gets the value `fallback` given by the caller.  The solver passes the
+semi-Lagrangian increment of a virtual particle arriving at the node (particles.backtrack), and
+dt a^n (V^n advanced by its acceleration only) where that path leaves the rank's cells.
 """
 import numpy as np
 from numba import njit
@@ -50,15 +51,13 @@ def moments(x, f, cell, cells, bary, points, mom):
 
 @njit(cache=True)
 def fit(mom, fallback, out, min_det):
-    """Nodal values from moments (see module docstring); returns the number of empty nodes."""
-    empty = 0
+    """Nodal values from moments (see module docstring); fallback where no particle came."""
     for i in range(mom.shape[0]):
         m = mom[i]
         s0 = m[0]
         if s0 <= 0.0:
             out[i, 0] = fallback[i, 0]
             out[i, 1] = fallback[i, 1]
-            empty += 1
             continue
         # centred, scaled second moments: is a linear fit well posed?
         mx, my = m[1] / s0, m[2] / s0
@@ -79,11 +78,11 @@ def fit(mom, fallback, out, min_det):
             bx = (cyy * cfx - cxy * cfy) / det
             by = (-cxy * cfx + cxx * cfy) / det
             out[i, a] = fm - bx * mx - by * my
-    return empty
 
 
 def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=1e-3):
-    """Project particle `values` (n, 2) to the local nodes; returns (nodal (nl, 2), n_empty owned).
+    """Project particle `values` (n, 2) to the local nodes; returns (nodal (nl, 2), empty), with
+    `empty` the owned nodes that no particle reached (they hold `fallback`).
 
     mom_vec: a ghosted PETSc vector of block size NMOM over the nodes (reused between calls).
     """
@@ -96,8 +95,7 @@ def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det
         min_det = np.inf
     out = np.empty((len(mesh.points), 2))
     with mom_vec.localForm() as lf:
-        empty_own = fit(lf.array.reshape(-1, NMOM)[:mesh.n_own_nodes], fallback[:mesh.n_own_nodes],
-                        out[:mesh.n_own_nodes], min_det)
-        fit(lf.array.reshape(-1, NMOM)[mesh.n_own_nodes:], fallback[mesh.n_own_nodes:],
-            out[mesh.n_own_nodes:], min_det)
-    return out, empty_own
+        mom = lf.array.reshape(-1, NMOM)
+        fit(mom, fallback, out, min_det)
+        empty = np.flatnonzero(mom[:mesh.n_own_nodes, 0] <= 0.0)
+    return out, empty

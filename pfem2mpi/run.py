@@ -98,6 +98,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
         "substeps": comm.allreduce(c.substeps, op=MPI.SUM),
         "halo_overruns": comm.allreduce(c.overruns, op=MPI.SUM),
         "empty_node_projections": comm.allreduce(c.empty_nodes, op=MPI.SUM),
+        "empty_node_backtracks_failed": comm.allreduce(c.backtrack_failed, op=MPI.SUM),
         "migration": {"sent": comm.allreduce(solver.migrator.sent_total, op=MPI.SUM),
                       "rounds": solver.migrator.rounds_total},
         "forces": stats,

@@ -146,6 +146,7 @@ class Counters:
     substeps: int = 0
     overruns: int = 0
     empty_nodes: int = 0
+    backtrack_failed: int = 0
     cfl_max: float = 0.0
 
 
@@ -186,6 +187,10 @@ class Solver:
         self.dt = case["time"]["dt"]
         self.ops = build_operators(mesh, self.bc, case, self.dt)
         self.migrator = Migrator(mesh)
+        self.node_cell = np.zeros(len(mesh.points), dtype=np.int64)   # a local cell of each node
+        self.node_cell[mesh.cells[::-1].ravel()] = np.repeat(np.arange(len(mesh.cells))[::-1], 3)
+        self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
+        np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, 3))
         self.counters = Counters()
         self.timer = Timer(self.counters)
         # work fields
@@ -278,7 +283,13 @@ class Solver:
             fallback = dt * self.A.a
             self.dVhh.a[:], empty = project(mesh, parts.x, parts.v - Vn_at, parts.cell, self.mom,
                                             fallback, linear=self.pc["projection"] == "linear")
-            self.counters.empty_nodes += empty
+            # nodes no particle reached: a virtual particle traced back along the streamline
+            self.counters.backtrack_failed += P.backtrack(
+                empty, self.node_cell, Vs, As, dt, self.pc["substep_courant"],
+                self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,
+                bc.edge_kind, self.node_h, self.dVhh.a)
+            self.dVhh.update()
+            self.counters.empty_nodes += len(empty)
 
         with T("IV_viscous"):
             # fixed values of the increment: V_D(t^{n+1}) - V^n at Dirichlet dofs

@@ -25,7 +25,7 @@ def test_linear_field_is_projected_exactly(mesh):
     parts = P.initial_particles(m, 3, np.zeros((len(m.points), 2)))
     f = lambda x: np.stack([1.0 + 2.0 * x[:, 0] - 3.0 * x[:, 1], -0.5 + x[:, 0] + 4 * x[:, 1]], 1)  # noqa
     out, empty = run_projection(m, parts, f(parts.x), np.full((len(m.points), 2), np.nan))
-    assert empty == 0
+    assert len(empty) == 0
     err = np.abs(out - f(m.points)).max()
     assert err < 1e-10
 
@@ -65,6 +65,34 @@ def test_node_without_particles_takes_the_fallback(mesh):
     parts.keep(node != 0)
     fallback = np.tile([7.0, 8.0], (len(m.points), 1))
     out, empty = run_projection(m, parts, np.ones((len(parts), 2)), fallback)
-    assert empty == 1
+    assert list(empty) == [0]
     assert np.array_equal(out[0], [7.0, 8.0])
     assert np.allclose(out[1:], 1.0)
+
+
+def test_backtracked_value_of_an_empty_node(mesh):
+    """The solver's value for a node no particle reached: the increment a particle arriving there
+    along the streamline would bring.  Uniform V and constant a: exactly dt * a."""
+    from pfem2mpi.mesh import OPEN
+    m = mesh
+    V = np.tile([1.0, 0.2], (len(m.points), 1))
+    A = np.tile([0.5, -1.0], (len(m.points), 1))
+    node_cell = np.zeros(len(m.points), dtype=np.int64)
+    node_cell[m.cells.ravel()] = np.repeat(np.arange(len(m.cells)), 3)
+    node_h = np.full(len(m.points), np.inf)
+    np.minimum.at(node_h, m.cells.ravel(), np.repeat(m.h, 3))
+    interior = np.flatnonzero((m.points[:, 0] > 0.5) & (m.points[:, 0] < 2.0) &
+                              (np.abs(m.points[:, 1] - 0.2) < 0.15) &
+                              (np.linalg.norm(m.points - [0.2, 0.2], axis=1) > 0.3))
+    out = np.full((len(m.points), 2), np.nan)
+    kind = np.where(m.edge_bnd >= 0, OPEN, -1)
+    failed = P.backtrack(interior, node_cell, V, A, 0.1, 0.25, 50, m.points, m.cells, m.bary,
+                         m.nbr, kind, node_h, out)
+    assert failed == 0
+    assert np.allclose(out[interior], [0.05, -0.1], atol=1e-13)
+    # a linear field u = (y, 0) transported by itself: V(x_d) - V(x_i) = -dt * v * 1 = 0 for v = 0
+    V2 = np.stack([m.points[:, 1], np.zeros(len(m.points))], 1)
+    out2 = np.full((len(m.points), 2), np.nan)
+    P.backtrack(interior, node_cell, V2, 0 * A, 0.1, 0.25, 50, m.points, m.cells, m.bary,
+                m.nbr, kind, node_h, out2)
+    assert np.abs(out2[interior]).max() < 1e-12
