@@ -62,6 +62,8 @@ class Mesh:
     grad: np.ndarray = None  # (ncl, 3, 2) gradients of the P1 shape functions
     bary: np.ndarray = None  # (ncl, 3, 3) lambda_k = bary[c,k,0] + bary[c,k,1] x + bary[c,k,2] y
     h: np.ndarray = None     # (ncl,) cell size sqrt(2 area)
+    dm: object = None        # the same partition as a distributed PETSc DMPlex (load_mesh)
+    dm_cell: np.ndarray = None  # mesh (file) id of each DMPlex cell
 
     @property
     def ghost_nodes(self):
@@ -256,12 +258,14 @@ def fingerprint(gm):
     return h.hexdigest()[:16]
 
 
-def split(gm, nparts):
-    """On rank 0: the local-mesh dictionaries of every rank."""
+def split(gm, nparts, part=None):
+    """On rank 0: the local-mesh dictionaries of every rank (cell partition `part`, METIS's by
+    default)."""
     N, Nc = len(gm.points), len(gm.cells)
     nbr_g, ekey = neighbours(gm.cells, N)
     edge_bnd_g = boundary_map(gm, nbr_g, ekey)
-    part = metis_partition(gm.cells, N, nparts)
+    if part is None:
+        part = metis_partition(gm.cells, N, nparts)
 
     node_owner = np.full(N, nparts, dtype=np.int64)
     np.minimum.at(node_owner, gm.cells.ravel(), np.repeat(part, 3))
@@ -322,13 +326,68 @@ def geometry(m):
     return m
 
 
-def load_mesh(comm, case):
-    """Read (or generate) the case's mesh on rank 0, partition it and give each rank its Mesh."""
+def to_dmplex(comm, gm, part):
+    """The mesh as a distributed PETSc DMPlex: built on rank 0 (gm, part given there, None
+    elsewhere), handed the METIS partition through a shell partitioner and distributed with a
+    one-cell overlap.  Returns (dm, mesh_cell): mesh_cell[c] is the mesh (file) id of the
+    DMPlex's local cell c."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    if comm.rank == 0:
+        cells = gm.cells.astype(PETSc.IntType)
+        pts = gm.points
+        order = np.argsort(part, kind="stable").astype(PETSc.IntType)
+        sizes = np.bincount(part, minlength=comm.size).astype(PETSc.IntType)
+    else:
+        cells, pts = np.zeros((0, 3), dtype=PETSc.IntType), np.zeros((0, 2))
+        order, sizes = np.zeros(0, dtype=PETSc.IntType), np.zeros(comm.size, dtype=PETSc.IntType)
+    dm = PETSc.DMPlex().createFromCellList(2, cells, pts, interpolate=True, comm=comm)
+    partitioner = dm.getPartitioner()
+    partitioner.setType(PETSc.Partitioner.Type.SHELL)
+    partitioner.setShellPartition(comm.size, sizes, order)
+    # on rank 0 the cells are DMPlex points 0 .. Nc-1 in mesh order: send each point's number
+    # along the migration star forest to learn the mesh id of every distributed cell
+    orig = np.arange(dm.getChart()[1], dtype=PETSc.IntType)
+    if comm.size > 1:
+        sf = dm.distribute(overlap=1)
+        new = np.full(dm.getChart()[1], -1, dtype=PETSc.IntType)
+        sf.bcastBegin(MPI.INT if PETSc.IntType == np.int32 else MPI.INT64_T, orig, new, MPI.REPLACE)
+        sf.bcastEnd(MPI.INT if PETSc.IntType == np.int32 else MPI.INT64_T, orig, new, MPI.REPLACE)
+        orig = new
+    dm.setName("mesh")
+    cs, ce = dm.getHeightStratum(0)
+    return dm, orig[cs:ce].astype(np.int64)
+
+
+def dmplex_cells(dm, mesh_cell):
+    """(owned, overlap) mesh cell ids of this rank's part of the DMPlex."""
+    cs, ce = dm.getHeightStratum(0)
+    ghost = np.zeros(ce - cs, dtype=bool)
+    if dm.getComm().getSize() > 1:
+        ghost = np.isin(np.arange(cs, ce), dm.getPointSF().getGraph()[1])
+    return np.sort(mesh_cell[~ghost]), np.sort(mesh_cell[ghost])
+
+
+def load_mesh(comm, case, with_dmplex=True):
+    """Read (or generate) the case's mesh on rank 0, partition it with METIS, give each rank its
+    Mesh, and hand the same partition to a distributed DMPlex (`mesh.dm`)."""
+    from .parallel import check_all
+
     def build():
         path = mesh_source(case)
         gm = read_gmsh(path, case["mesh"]["size_factor"])
-        return split(gm, comm.size)
+        part = metis_partition(gm.cells, len(gm.points), comm.size)
+        return gm, part, split(gm, comm.size, part)
 
-    parts = on_root(comm, build)
+    gm, part, parts = on_root(comm, build) or (None, None, None)
     local = comm.scatter(parts, root=0)
-    return geometry(Mesh(comm=comm, **local))
+    mesh = geometry(Mesh(comm=comm, **local))
+    if with_dmplex:
+        mesh.dm, mesh.dm_cell = to_dmplex(comm, gm, part)
+        owned, overlap = dmplex_cells(mesh.dm, mesh.dm_cell)
+        same = (np.array_equal(owned, np.sort(mesh.cell_gid[:mesh.n_own_cells])) and
+                np.array_equal(overlap, np.sort(mesh.cell_gid[mesh.n_own_cells:])))
+        check_all(comm, same, f"rank {comm.rank}: the DMPlex partition or overlap differs from the "
+                              "solver's local mesh")
+    return mesh

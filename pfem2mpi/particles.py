@@ -303,6 +303,18 @@ def initial_particles(mesh, per_sub, V):
     return seed(mesh, need, 0, np.zeros_like(need), V)
 
 
+@njit(cache=True, inline="always")
+def _locate_inside(c, x, y, points, cells, bary, nbr, edge_kind):
+    """Locate (x, y) from cell c, clamping it inside the domain at a boundary; ok is False when
+    the point lies beyond this rank's cells."""
+    r, c, l0, l1, l2 = walk(c, x, y, bary, nbr, edge_kind)
+    if r == HIT_HALO:
+        return False, x, y, c, l0, l1, l2
+    if r != FOUND:
+        x, y, l0, l1, l2 = _clamp(points, cells, c, l0, l1, l2)
+    return True, x, y, c, l0, l1, l2
+
+
 @njit(cache=True)
 def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
               node_h, out):
@@ -325,25 +337,18 @@ def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary,
         ok = True
         for _ in range(n):
             ux, uy = _interp(V, cells, c, l0, l1, l2)
-            mx, my = px - 0.5 * hs * ux, py - 0.5 * hs * uy
-            r, cm, m0, m1, m2 = walk(c, mx, my, bary, nbr, edge_kind)
-            if r == HIT_HALO:
-                ok = False
+            ok, mx, my, cm, m0, m1, m2 = _locate_inside(c, px - 0.5 * hs * ux, py - 0.5 * hs * uy,
+                                                        points, cells, bary, nbr, edge_kind)
+            if not ok:
                 break
-            if r != FOUND:
-                mx, my, m0, m1, m2 = _clamp(points, cells, cm, m0, m1, m2)
             ux, uy = _interp(V, cells, cm, m0, m1, m2)
             ax, ay = _interp(A, cells, cm, m0, m1, m2)
             gx += hs * ax
             gy += hs * ay
-            nx, ny = px - hs * ux, py - hs * uy
-            r, cn, n0, n1, n2 = walk(c, nx, ny, bary, nbr, edge_kind)
-            if r == HIT_HALO:
-                ok = False
+            ok, px, py, c, l0, l1, l2 = _locate_inside(c, px - hs * ux, py - hs * uy, points, cells,
+                                                       bary, nbr, edge_kind)
+            if not ok:
                 break
-            if r != FOUND:
-                nx, ny, n0, n1, n2 = _clamp(points, cells, cn, n0, n1, n2)
-            px, py, c, l0, l1, l2 = nx, ny, cn, n0, n1, n2
         if not ok:
             failed += 1
             continue

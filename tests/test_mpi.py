@@ -64,3 +64,43 @@ def test_particle_balance_exact(runs, n):
     assert bal["outflow"] > 0
     if n > 1:   # particles really crossed between ranks
         assert runs[n]["summary"]["migration"]["sent"] > 0
+
+
+DMPLEX_CHECK = """
+import sys
+import numpy as np
+from mpi4py import MPI
+from pfem2mpi.config import load_case
+from pfem2mpi.mesh import dmplex_cells, load_mesh
+case = load_case(sys.argv[1], ["mesh.params.size=0.04", "mesh.params.cylinder_size=0.01",
+                               "mesh.params.wake_size=0.02"])
+m = load_mesh(MPI.COMM_WORLD, case)
+owned, overlap = dmplex_cells(m.dm, m.dm_cell)
+ok = np.array_equal(owned, np.sort(m.cell_gid[:m.n_own_cells])) and \\
+    np.array_equal(overlap, np.sort(m.cell_gid[m.n_own_cells:]))
+total = MPI.COMM_WORLD.allreduce(len(owned))
+print(f"rank {MPI.COMM_WORLD.rank} owned {len(owned)} overlap {len(overlap)} same {ok} total {total}")
+"""
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [2, 3])
+def test_dmplex_carries_the_metis_partition_and_overlap(tmp_path, n):
+    """The METIS partition handed to a DMPlex through a shell partitioner and distributed with a
+    one-cell overlap gives each rank exactly the solver's owned and ghost cells."""
+    import subprocess
+    import sys
+    script = tmp_path / "check.py"
+    script.write_text(DMPLEX_CHECK)
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               PFEM2MPI_CACHE=str(tmp_path / "cache"), PYTHONPATH=ROOT)
+    r = subprocess.run(["mpirun", "-n", str(n), "--oversubscribe", sys.executable, str(script),
+                        os.path.join(ROOT, "cases", "dfg_2d1.toml")], capture_output=True, text=True,
+                       timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    import re
+    found = re.findall(r"rank (\d+) owned (\d+) overlap (\d+) same (\w+) total (\d+)", r.stdout)
+    assert sorted(int(f[0]) for f in found) == list(range(n))
+    assert all(f[3] == "True" for f in found)
+    assert sum(int(f[1]) for f in found) == int(found[0][4])
+    assert min(int(f[2]) for f in found) > 0
