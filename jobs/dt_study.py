@@ -13,6 +13,9 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from pfem2mpi.forces import statistics  # noqa: E402
+from pfem2mpi.io import read_forces  # noqa: E402
 REF = {"cd_max": 3.23, "cl_max": 1.00, "strouhal": 0.300}
 BOUND = {"cd_max": 3.0, "cl_max": 10.0, "strouhal": 3.0}   # the core issue's bounds, percent
 
@@ -20,10 +23,12 @@ BOUND = {"cd_max": 3.0, "cl_max": 10.0, "strouhal": 3.0}   # the core issue's bo
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--ranks", type=int, default=2)
-    ap.add_argument("--dts", type=float, nargs="+", default=[0.0025, 0.005, 0.01, 0.02, 0.03])
+    ap.add_argument("--dts", type=float, nargs="+", default=[0.000667, 0.0025, 0.005, 0.01, 0.02])
     ap.add_argument("--end", type=float, default=6.0)
     ap.add_argument("--out", default=os.path.join(ROOT, "results", "dt_study"))
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--reuse", action="store_true",
+                    help="do not rerun a dt whose run directory is complete; recompute its statistics")
     a = ap.parse_args()
     rows = []
     for dt in a.dts:
@@ -34,9 +39,11 @@ def main():
                "--set", f"forces.average_from={a.end - 3}"]
         for s in a.set:
             cmd += ["--set", s]
-        subprocess.run(cmd, check=True)
+        if not (a.reuse and os.path.exists(os.path.join(out, "summary.json"))):
+            subprocess.run(cmd, check=True)
         s = json.load(open(os.path.join(out, "summary.json")))
-        f = s["forces"]["cylinder"]
+        h = read_forces(os.path.join(out, "forces_cylinder.csv"))
+        f = statistics(h["time"], h["cd"], h["cl"], a.end - 3, 1.0, 0.1)
         rows.append((dt, s, f))
     lines = ["| dt | max CFL | mean CFL | c_D max | c_L max | St | err c_D max | err c_L max | err St "
              "| wall s per simulated s |", "|" + "---|" * 10]

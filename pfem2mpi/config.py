@@ -58,6 +58,7 @@ SCHEMA = {
         "reference_velocity": (float, 1.0),
         "reference_length": (float, 1.0),
         "average_from": (float, 0.0),     # start of the averaging window (time)
+        "smooth_time": (float, 0.0),      # averaging of the signal for maxima; 0: 0.05 L_ref/U_ref
     },
     "output": {
         "progress_every": (int, 10),

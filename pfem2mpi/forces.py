@@ -47,30 +47,57 @@ class ForceBoundary:
         return m.comm.allreduce(f, op=MPI.SUM)
 
 
-def statistics(t, cd, cl, t_from, ref_velocity, ref_length):
-    """Force statistics over t >= t_from: means, maxima, amplitudes ((max - min) / 2), Strouhal."""
+def smooth(signal, width):
+    """Centred moving average over `width` samples (edges use the samples available)."""
+    if width <= 1:
+        return signal
+    k = np.ones(width)
+    return np.convolve(signal, k, mode="same") / np.convolve(np.ones(len(signal)), k, mode="same")
+
+
+def statistics(t, cd, cl, t_from, ref_velocity, ref_length, smooth_time=None):
+    """Force statistics over t >= t_from: means, maxima, amplitudes ((max - min) / 2), Strouhal.
+
+    The consistent force contains rho du/dt, so step-to-step velocity noise shows in it as
+    noise ~ 1/dt.  Maxima and frequency are taken from the signal averaged over smooth_time
+    (default 0.05 L_ref / U_ref: far shorter than any shedding period); the raw maxima are
+    reported too (cd_max_raw, cl_max_raw).
+    """
     t, cd, cl = map(np.asarray, (t, cd, cl))
     sel = t >= t_from
     out = {"window": [float(t_from), float(t[-1]) if len(t) else None], "samples": int(sel.sum())}
     if sel.sum() < 2:
         return out
     t, cd, cl = t[sel], cd[sel], cl[sel]
-    out.update(cd_mean=float(cd.mean()), cd_max=float(cd.max()), cd_min=float(cd.min()),
-               cd_amplitude=float(0.5 * (cd.max() - cd.min())), cl_mean=float(cl.mean()),
-               cl_max=float(cl.max()), cl_min=float(cl.min()),
-               cl_amplitude=float(0.5 * (cl.max() - cl.min())))
-    f = frequency(t, cl)
+    if smooth_time is None:
+        smooth_time = 0.05 * ref_length / ref_velocity
+    dt = (t[-1] - t[0]) / (len(t) - 1)
+    w = max(1, int(round(smooth_time / dt)))
+    scd, scl = smooth(cd, w), smooth(cl, w)
+    out.update(cd_mean=float(cd.mean()), cd_max=float(scd.max()), cd_min=float(scd.min()),
+               cd_amplitude=float(0.5 * (scd.max() - scd.min())), cl_mean=float(cl.mean()),
+               cl_max=float(scl.max()), cl_min=float(scl.min()),
+               cl_amplitude=float(0.5 * (scl.max() - scl.min())),
+               cd_max_raw=float(cd.max()), cl_max_raw=float(cl.max()), smooth_time=float(w * dt))
+    f = frequency(t, scl)
     out["frequency"] = f
     out["strouhal"] = None if f is None else float(f * ref_length / ref_velocity)
     return out
 
 
 def frequency(t, signal):
-    """Mean frequency from the upward mean-crossings of a signal (linear interpolation);
-    None with fewer than two full periods."""
+    """Mean frequency from the upward crossings of the mean, with hysteresis (a crossing counts
+    only after the signal went below mean - a/4, a the amplitude) so that noise cannot add
+    crossings; linear interpolation between samples.  None with fewer than two full periods."""
     s = signal - signal.mean()
-    i = np.flatnonzero((s[:-1] < 0) & (s[1:] >= 0))
-    if len(i) < 3:
+    band = 0.25 * 0.5 * (s.max() - s.min())
+    armed, tc = False, []
+    for i in range(len(s) - 1):
+        if s[i] < -band:
+            armed = True
+        if armed and s[i] < 0 <= s[i + 1]:
+            tc.append(t[i] - s[i] * (t[i + 1] - t[i]) / (s[i + 1] - s[i]))
+            armed = False
+    if len(tc) < 3:
         return None
-    tc = t[i] - s[i] * (t[i + 1] - t[i]) / (s[i + 1] - s[i])
     return float((len(tc) - 1) / (tc[-1] - tc[0]))

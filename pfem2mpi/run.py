@@ -81,7 +81,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
 
     loop_time = time.perf_counter() - loop0
     stats = {b: statistics([h[0] for h in hist], [h[1] for h in hist], [h[2] for h in hist],
-                           fc["average_from"], fc["reference_velocity"], fc["reference_length"])
+                           fc["average_from"], fc["reference_velocity"], fc["reference_length"],
+                           fc["smooth_time"] or None)
              for b, hist in history.items()}
     c = solver.counters
     secs = {k: comm.allreduce(v, op=MPI.MAX) for k, v in c.seconds.items()}
