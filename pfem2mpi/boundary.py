@@ -10,6 +10,7 @@ A node on several velocity boundaries takes the value of the one listed last in 
 from dataclasses import dataclass
 
 import numpy as np
+from mpi4py import MPI
 
 from .config import evaluate
 from .mesh import OPEN, WALL
@@ -86,7 +87,7 @@ def setup(mesh, case):
             p_expr.append((bc["pressure"], np.isin(p_nodes, mesh.boundary_nodes(name))))
 
     # with no pressure boundary anywhere the pressure is fixed at the node with PETSc number 0
-    has_p = mesh.comm.allreduce(len(p_nodes) > 0, op=_lor())
+    has_p = mesh.comm.allreduce(len(p_nodes) > 0, op=MPI.LOR)
     pinned = not has_p
     if pinned:
         zero = np.flatnonzero(mesh.node_gid == 0)
@@ -99,7 +100,3 @@ def setup(mesh, case):
         kind[sel] = OPEN if "velocity" not in given[name] else WALL
     return BoundaryConditions(vel_nodes, which[vel_nodes], exprs, p_nodes, p_expr, kind, pinned)
 
-
-def _lor():
-    from mpi4py import MPI
-    return MPI.LOR

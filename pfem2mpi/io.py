@@ -49,6 +49,22 @@ class ForceLog:
         self.f.close()
 
 
+class StepLog:
+    """steps.csv: step,time,cfl_max,cfl_mean,particles for every step."""
+
+    def __init__(self, out_dir):
+        self.f = open(os.path.join(out_dir, "steps.csv"), "w", newline="")
+        self.w = csv.writer(self.f)
+        self.w.writerow(["step", "time", "cfl_max", "cfl_mean", "particles"])
+
+    def add(self, step, t, cfl_max, cfl_mean, particles):
+        self.w.writerow([step, repr(t), repr(cfl_max), repr(cfl_mean), particles])
+        self.f.flush()
+
+    def close(self):
+        self.f.close()
+
+
 def read_forces(path):
     """Columns of a force CSV as a dict of lists."""
     with open(path) as f:

@@ -8,7 +8,7 @@ from . import io
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
 from .parallel import RunError, log, on_root
-from .solver import STAGES, Solver
+from .solver import Solver
 
 
 def warmup(comm):
@@ -40,6 +40,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
     qref = 0.5 * rho * fc["reference_velocity"] ** 2 * fc["reference_length"]
     bodies = {b: ForceBoundary(mesh, mesh.boundary_nodes(b)) for b in fc["boundaries"]}
     logs = on_root(comm, lambda: {b: io.ForceLog(out_dir, b) for b in bodies}) or {}
+    steps = on_root(comm, io.StepLog, out_dir)
 
     dt, end = solver.dt, case["time"]["end"]
     nsteps = int(round(end / dt))
@@ -64,6 +65,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
             cfl_hist.append(cmean)
             solver.check_finite(s)
             alive, expected = solver.balance(s)
+            if comm.rank == 0:
+                steps.add(s.step, s.t, cmax, cmean, alive)
             if alive != expected:
                 raise RunError(f"particle balance broken at step {s.step}: {alive} alive, but "
                                f"seeded {s.seeded} - outflow {s.outflow} - deleted {s.deleted} = "
@@ -76,7 +79,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
                     f"particles {alive}  {el / s.step:6.3f} s/step  {forces}")
     finally:
         if comm.rank == 0:
-            for lg in logs.values():
+            for lg in list(logs.values()) + [steps]:
                 lg.close()
 
     loop_time = time.perf_counter() - loop0

@@ -44,7 +44,7 @@ from . import fem, particles as P
 from .boundary import setup as setup_bc
 from .config import evaluate
 from .migration import Migrator
-from .parallel import RunError, ghost_vec, sum_ghosts, update_ghosts
+from .parallel import RunError, ghost_vec, update_ghosts
 from .projection import NMOM, project
 
 STAGES = ["I_acceleration", "II_streamlines", "II_migration", "III_projection", "IV_viscous",
@@ -84,7 +84,6 @@ class Operators:
     ksp_v: PETSc.KSP
     ksp_p: PETSc.KSP
     ml: np.ndarray        # lumped mass of the owned nodes
-    dt: float
 
 
 def build_operators(mesh, bc, case, dt):
@@ -123,7 +122,7 @@ def build_operators(mesh, bc, case, dt):
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area))
     return Operators(K, G, C, S, S_Pi, M, v_lift.petsc(comm), p_lift.petsc(comm), ksp_v, ksp_p,
-                     ml[:mesh.n_own_nodes].copy(), dt)
+                     ml[:mesh.n_own_nodes].copy())
 
 
 @dataclass

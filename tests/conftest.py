@@ -3,7 +3,6 @@ import os
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 from mpi4py import MPI
 
@@ -42,10 +41,13 @@ def dfg_gm(mesh_dir):
     return global_mesh(mesh_dir, "dfg", size=0.05)
 
 
-def mpirun(nranks, args, timeout=600, env=None):
-    """Run `python -m pfem2mpi args` on nranks MPI ranks; returns the CompletedProcess."""
+def mpirun(nranks, args, timeout=600, env=None, script=None):
+    """Run `python -m pfem2mpi args` (or `python script args`) on nranks MPI ranks; returns the
+    CompletedProcess."""
     e = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
              OMPI_MCA_rmaps_base_oversubscribe="1")
+    e.setdefault("PYTHONPATH", ROOT)
     e.update(env or {})
-    cmd = ["mpirun", "-n", str(nranks), "--oversubscribe", sys.executable, "-m", "pfem2mpi"] + args
+    run = [str(script)] if script else ["-m", "pfem2mpi"]
+    cmd = ["mpirun", "-n", str(nranks), "--oversubscribe", sys.executable] + run + args
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)

@@ -31,7 +31,8 @@ def runs(request, tmp_path_factory):
         assert r.returncode == 0, r.stderr[-3000:]
         out[n] = {"fields": dict(np.load(d / "fields.npz")),
                   "summary": json.loads((d / "summary.json").read_text()),
-                  "forces": read_forces(d / "forces_cylinder.csv")}
+                  "forces": read_forces(d / "forces_cylinder.csv"),
+                  "steps": np.loadtxt(d / "steps.csv", delimiter=",", skiprows=1)}
     return out
 
 
@@ -53,6 +54,17 @@ def test_forces_agree_across_rank_counts(runs, n):
     for k in ("cd", "cl"):
         x, y = np.array(a[k]), np.array(b[k])
         assert np.abs(x - y).max() <= 1e-10 * np.abs(x).max(), k
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [2, 3])
+def test_cfl_is_logged_every_step(runs, n):
+    a, b = runs[1]["steps"], runs[n]["steps"]
+    assert a.shape == b.shape == (20, 5)
+    assert np.array_equal(a[:, 0], np.arange(1, 21))
+    assert (a[:, 2] > a[:, 3]).all() and a[:, 3].min() > 0          # max > mean > 0
+    assert np.allclose(a[:, 2:4], b[:, 2:4], rtol=1e-10)
+    assert np.array_equal(a[:, 4], b[:, 4])                        # particles alive
 
 
 @pytest.mark.mpi
@@ -88,15 +100,10 @@ print(f"rank {MPI.COMM_WORLD.rank} owned {len(owned)} overlap {len(overlap)} sam
 def test_dmplex_carries_the_metis_partition_and_overlap(tmp_path, n):
     """The METIS partition handed to a DMPlex through a shell partitioner and distributed with a
     one-cell overlap gives each rank exactly the solver's owned and ghost cells."""
-    import subprocess
-    import sys
     script = tmp_path / "check.py"
     script.write_text(DMPLEX_CHECK)
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               PFEM2MPI_CACHE=str(tmp_path / "cache"), PYTHONPATH=ROOT)
-    r = subprocess.run(["mpirun", "-n", str(n), "--oversubscribe", sys.executable, str(script),
-                        os.path.join(ROOT, "cases", "dfg_2d1.toml")], capture_output=True, text=True,
-                       timeout=300, env=env)
+    r = mpirun(n, [os.path.join(ROOT, "cases", "dfg_2d1.toml")], timeout=300, script=script,
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
     assert r.returncode == 0, r.stderr[-3000:]
     import re
     found = re.findall(r"rank (\d+) owned (\d+) overlap (\d+) same (\w+) total (\d+)", r.stdout)

@@ -42,7 +42,8 @@ def test_linear_projection_with_random_particles(mesh):
     f = lambda x: np.stack([x[:, 0] + x[:, 1], 2 * x[:, 0]], 1)  # noqa
     out, empty = run_projection(m, parts, f(parts.x), np.zeros((len(m.points), 2)))
     mean, _ = run_projection(m, parts, f(parts.x), np.zeros((len(m.points), 2)), linear=False)
-    reached = ~np.isnan(out[:, 0])
+    assert len(empty) < 0.05 * m.n_own_nodes          # a few nodes lose all their particles
+    assert np.isfinite(out).all()
     exact = np.abs(out - f(m.points)).max(axis=1) < 1e-9
     assert exact.mean() > 0.95
     assert np.abs(out - f(m.points)).max() <= np.abs(mean - f(m.points)).max() + 1e-12
