@@ -13,7 +13,25 @@ def parser():
                    help="override a case key, e.g. --set time.dt=0.005 (repeatable)")
     p.add_argument("--steps", type=int, default=None, help="stop after this many steps")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--restart", metavar="PATH|latest",
+                   help="continue from a checkpoint file, or the newest one in --out ('latest')")
+    p.add_argument("--max-wall-time", metavar="SECONDS|HH:MM:SS", type=wall_time,
+                   help="write a checkpoint and stop before this much wall time has passed")
     return p
+
+
+def wall_time(text):
+    """'3600', '90:00' or '01:30:00' -> seconds."""
+    try:
+        parts = [float(x) for x in text.split(":")]
+        if len(parts) > 3 or any(x < 0 for x in parts):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected seconds or HH:MM:SS") from None
+    sec = 0.0
+    for x in parts:
+        sec = 60.0 * sec + x
+    return sec
 
 
 def main(argv=None):
@@ -33,9 +51,14 @@ def main(argv=None):
         case = comm.bcast(case, root=0)
         out = args.out or os.path.join("results", case["name"])
         from .run import run
-        run(comm, case, out, max_steps=args.steps, quiet=args.quiet)
+        summary = run(comm, case, out, max_steps=args.steps, quiet=args.quiet,
+                      restart=args.restart, max_wall_time=args.max_wall_time)
     except (RunError, CaseError) as e:
         if comm.rank == 0:
             print(f"pfem2mpi: error: {e}", file=sys.stderr, flush=True)
         return 2
+    stopped = summary.get("stopped") or ""
+    if stopped.startswith("signal"):      # stopped by a signal: the conventional 128 + signal
+        import signal
+        return 128 + int(getattr(signal, stopped.split()[1]))
     return 0

@@ -63,6 +63,13 @@ SCHEMA = {
     "output": {
         "progress_every": (int, 10),
         "plot": (bool, True),
+        "every": (int, 0),                # XDMF/HDF5 field series every N steps (0: final fields only)
+        "particles": (bool, False),       # the particles too, as a point cloud (particles.xdmf)
+    },
+    "checkpoint": {
+        "every": (int, 0),                # HDF5 checkpoint every N steps (0: only at the end / on a stop)
+        "keep": (int, 2),                 # keep the newest K complete checkpoints
+        "at_end": (bool, True),           # one more at the end of the run
     },
     "reference": {},  # free: published values, numbers or [low, high]
 }
@@ -182,6 +189,12 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: particles.max_substeps = {p['max_substeps']}: must be >= 1")
     if not 0 <= p["pic_fraction"] <= 1:
         raise CaseError(f"{source}: particles.pic_fraction = {p['pic_fraction']}: must be in [0, 1]")
+    for k in ("output.every", "checkpoint.every"):
+        sec, key = k.split(".")
+        if case[sec][key] < 0:
+            raise CaseError(f"{source}: {k} = {case[sec][key]}: must be >= 0 (0: off)")
+    if case["checkpoint"]["keep"] < 1:
+        raise CaseError(f"{source}: checkpoint.keep = {case['checkpoint']['keep']}: must be >= 1")
     if case["output"]["progress_every"] < 1:
         raise CaseError(f"{source}: output.progress_every must be >= 1")
     if p["projection"] not in ("linear", "mean"):

@@ -12,13 +12,21 @@ from .config import to_toml
 FORCE_HEADER = ["step", "time", "fx", "fy", "cd", "cl"]
 
 
+def check_writable(out_dir):
+    """Create the run directory (rank 0); raises OSError naming the path if it cannot be written."""
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        probe = os.path.join(out_dir, ".write-test")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as e:
+        raise OSError(f"the output folder {out_dir!r} cannot be written: {e.strerror or e}") from None
+
+
 def prepare(out_dir, case):
-    """Create the run directory (rank 0); raises OSError with the path if it cannot be written."""
-    os.makedirs(out_dir, exist_ok=True)
-    probe = os.path.join(out_dir, ".write-test")
-    with open(probe, "w") as f:
-        f.write("ok")
-    os.remove(probe)
+    """Check the run directory and write the resolved case into it (rank 0)."""
+    check_writable(out_dir)
     write_atomic(os.path.join(out_dir, "case.toml"), to_toml(case))
 
 
@@ -29,40 +37,49 @@ def write_atomic(path, text):
     os.replace(tmp, path)
 
 
-class ForceLog:
-    """forces_<boundary>.csv with header step,time,fx,fy,cd,cl."""
+class CsvLog:
+    """A CSV file with a header, one row per step, flushed every row.  `rows` (e.g. from a
+    checkpoint) are written first, so a restarted run continues the file without a duplicate
+    or a missing row."""
 
-    def __init__(self, out_dir, boundary):
-        self.path = os.path.join(out_dir, f"forces_{boundary}.csv")
-        self.f = open(self.path, "w", newline="")
-        self.w = csv.writer(self.f)
-        self.w.writerow(FORCE_HEADER)
+    def __init__(self, path, header, ints, rows=None):
+        self.path, self.header, self.ints = path, header, ints
         self.rows = []
-
-    def add(self, step, t, fx, fy, cd, cl):
-        row = [step, t, fx, fy, cd, cl]
-        self.rows.append(row)
-        self.w.writerow([step, repr(t), repr(fx), repr(fy), repr(cd), repr(cl)])
-        self.f.flush()
-
-    def close(self):
-        self.f.close()
-
-
-class StepLog:
-    """steps.csv: step,time,cfl_max,cfl_mean,particles for every step."""
-
-    def __init__(self, out_dir):
-        self.f = open(os.path.join(out_dir, "steps.csv"), "w", newline="")
+        tmp = path + ".tmp"
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(header)
+            for r in rows if rows is not None else []:
+                w.writerow(self._fmt(r))
+                self.rows.append(self._typed(r))
+        os.replace(tmp, path)
+        self.f = open(path, "a", newline="")
         self.w = csv.writer(self.f)
-        self.w.writerow(["step", "time", "cfl_max", "cfl_mean", "particles"])
 
-    def add(self, step, t, cfl_max, cfl_mean, particles):
-        self.w.writerow([step, repr(t), repr(cfl_max), repr(cfl_mean), particles])
+    def _typed(self, row):
+        return [int(v) if i in self.ints else float(v) for i, v in enumerate(row)]
+
+    def _fmt(self, row):
+        return [str(int(v)) if i in self.ints else repr(float(v)) for i, v in enumerate(row)]
+
+    def add(self, *row):
+        self.rows.append(self._typed(row))
+        self.w.writerow(self._fmt(row))
         self.f.flush()
 
     def close(self):
         self.f.close()
+
+
+def ForceLog(out_dir, boundary, rows=None):
+    """forces_<boundary>.csv: step,time,fx,fy,cd,cl."""
+    return CsvLog(os.path.join(out_dir, f"forces_{boundary}.csv"), FORCE_HEADER, {0}, rows)
+
+
+def StepLog(out_dir, rows=None):
+    """steps.csv: step,time,cfl_max,cfl_mean,particles for every step."""
+    return CsvLog(os.path.join(out_dir, "steps.csv"),
+                  ["step", "time", "cfl_max", "cfl_mean", "particles"], {0, 4}, rows)
 
 
 def read_forces(path):

@@ -1,6 +1,8 @@
 """Small MPI helpers: rank-0 printing, errors raised together on every rank, ghosted vectors."""
 import sys
 
+import numpy as np
+
 from mpi4py import MPI
 from petsc4py import PETSc
 
@@ -67,3 +69,59 @@ def abort_on_exception(comm=MPI.COMM_WORLD):
             comm.Abort(1)
 
     sys.excepthook = hook
+
+
+# ----------------------------------------------------------------------------- block distribution
+# Checkpoints and outputs are stored in the mesh (file) numbering, rank-count independent.  For
+# parallel I/O the global index range [0, n) is cut into one contiguous block per rank; records
+# are moved to the rank of their block with `exchange`, and each rank writes or reads its block.
+def block(n, size, rank):
+    """[lo, hi) of rank's block of n items."""
+    return n * rank // size, n * (rank + 1) // size
+
+
+def block_rank(ids, n, size):
+    """The rank whose block holds each index in ids."""
+    starts = np.array([block(n, size, r)[0] for r in range(size)] + [n])
+    return np.searchsorted(starts, ids, side="right") - 1
+
+
+def records(**arrays):
+    """A structured array with one field per keyword array (same length; trailing dims kept)."""
+    n = len(next(iter(arrays.values())))
+    dt = np.dtype([(k, a.dtype, a.shape[1:]) for k, a in arrays.items()])
+    out = np.empty(n, dtype=dt)
+    for k, a in arrays.items():
+        out[k] = a
+    return out
+
+
+def exchange(comm, dest, data):
+    """Send record data[i] (a structured array) to rank dest[i]; returns the records this rank
+    receives, grouped by source rank in rank order, each group in its sender's order."""
+    order = np.argsort(dest, kind="stable")
+    send = np.ascontiguousarray(data[order])
+    scount = np.bincount(dest, minlength=comm.size).astype(np.int64)
+    rcount = np.array(comm.alltoall(scount.tolist()), dtype=np.int64)
+    recv = np.empty(int(rcount.sum()), dtype=data.dtype)
+    isz = data.dtype.itemsize
+    sb, rb = scount * isz, rcount * isz
+    sdisp = np.concatenate([[0], np.cumsum(sb)[:-1]])
+    rdisp = np.concatenate([[0], np.cumsum(rb)[:-1]])
+    comm.Alltoallv([send.view(np.uint8), (sb.tolist(), sdisp.tolist()), MPI.BYTE],
+                   [recv.view(np.uint8), (rb.tolist(), rdisp.tolist()), MPI.BYTE])
+    return recv
+
+
+def fetch(comm, ids, lo, values):
+    """Values at global indices ids, each rank holding values[i] for index lo + i of its block
+    (block(n, size, rank) with n the global length).  Returns values for ids, in ids' order."""
+    n = comm.allreduce(len(values), op=MPI.SUM)
+    req = records(id=np.asarray(ids, dtype=np.int64), at=np.arange(len(ids), dtype=np.int64),
+                  rank=np.full(len(ids), comm.rank, dtype=np.int64))
+    got = exchange(comm, block_rank(req["id"], n, comm.size), req)
+    reply = records(at=got["at"], value=values[got["id"] - lo])
+    back = exchange(comm, got["rank"], reply)
+    out = np.empty((len(ids),) + values.shape[1:], dtype=values.dtype)
+    out[back["at"]] = back["value"]
+    return out

@@ -1,10 +1,12 @@
 """A whole run: mesh, solver, time loop with forces and progress, run directory, summary."""
+import os
+import signal
 import time
 
 import numpy as np
 from mpi4py import MPI
 
-from . import io
+from . import checkpoint, io, xdmf
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
 from .parallel import RunError, log, on_root
@@ -23,50 +25,145 @@ def warmup(comm):
     comm.Barrier()
 
 
-def run(comm, case, out_dir, max_steps=None, quiet=False):
-    """Run `case`; writes the run directory on rank 0 and returns the summary dict (every rank)."""
+class Stopper:
+    """Decides, together on every rank, when to stop early: on SIGTERM / SIGINT / SIGUSR1 (the
+    first one; a second one acts as usual) or before `max_wall_time` seconds would run out."""
+
+    SIGNALS = ("SIGTERM", "SIGINT", "SIGUSR1")
+
+    def __init__(self, comm, wall0, max_wall_time=None):
+        self.comm, self.wall0, self.max_wall = comm, wall0, max_wall_time
+        self.got = 0
+        self.old = {}
+        for name in self.SIGNALS:
+            sig = getattr(signal, name)
+            try:
+                self.old[sig] = signal.signal(sig, self._handler)
+            except ValueError:        # not the main thread
+                pass
+
+    def _handler(self, sig, frame):
+        if self.got:
+            signal.signal(sig, self.old.get(sig, signal.SIG_DFL))
+            signal.raise_signal(sig)
+        self.got = sig
+
+    def restore(self):
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+
+    def check(self, step_seconds, checkpoint_seconds):
+        """Collective: None, or the reason to stop after this step."""
+        late = 0
+        if self.max_wall is not None:
+            left = self.max_wall - (time.perf_counter() - self.wall0)
+            late = int(left < 2.0 * step_seconds + 2.0 * checkpoint_seconds + 5.0)
+        flags = np.array([self.got, late], dtype=np.int64)
+        self.comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+        sig, late = int(flags[0]), int(flags[1])
+        if sig:
+            return f"signal {signal.Signals(sig).name}"
+        if late:
+            return f"--max-wall-time {self.max_wall:g} s"
+        return None
+
+
+def test_hook():
+    """PFEM2MPI_TEST_HOOK=name:step[:rank] provokes faults in the tests: kill_in_checkpoint
+    (SIGKILL in the middle of the checkpoint written at that step), signal (SIGTERM to itself
+    after that step), raise (an exception on that rank after that step)."""
+    spec = os.environ.get("PFEM2MPI_TEST_HOOK", "")
+    if not spec:
+        return None
+    parts = spec.split(":")
+    return parts[0], int(parts[1]), int(parts[2]) if len(parts) > 2 else 0
+
+
+def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall_time=None):
+    """Run `case` (from the checkpoint `restart`, a path or 'latest', if given); writes the run
+    directory and returns the summary dict (every rank)."""
     wall0 = time.perf_counter()
-    on_root(comm, io.prepare, out_dir, case)
+    say = (lambda *a: None) if quiet else (lambda *a: log(comm, *a))
+    if restart is not None:      # check the checkpoint before anything is written
+        ck_path, ck_attrs = checkpoint.open_checkpoint(comm, restart, out_dir, case)
+    on_root(comm, io.check_writable, out_dir)
     warmup(comm)
     mesh = load_mesh(comm, case)
     solver = Solver(mesh, case)
-    s = solver.initial_state()
-    say = (lambda *a: None) if quiet else (lambda *a: log(comm, *a))
+    hist = None
+    if restart is not None:
+        on_root(comm, checkpoint.check_mesh, ck_path, ck_attrs, mesh)
+        s, hist = checkpoint.read(comm, ck_path, mesh, solver, ck_attrs)
+        checkpoint.restore_counters(comm, ck_path, solver)
+        say(f"pfem2mpi: restart from {ck_path} (step {s.step}, t = {s.t:.6g}, written on "
+            f"{ck_attrs['ranks']} rank(s))")
+    else:
+        s = solver.initial_state()
+    hist = comm.bcast(hist, root=0) or {}
+    on_root(comm, io.prepare, out_dir, case)
     say(f"pfem2mpi: {case['name']}: {mesh.n_cells} cells, {mesh.n_nodes} nodes, "
-        f"{s.seeded} particles, {comm.size} rank(s), dt = {solver.dt}")
+        f"{comm.allreduce(len(s.parts))} particles, {comm.size} rank(s), dt = {solver.dt}")
 
     fc = case["forces"]
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
     qref = 0.5 * rho * fc["reference_velocity"] ** 2 * fc["reference_length"]
     bodies = {b: ForceBoundary(mesh, mesh.boundary_nodes(b)) for b in fc["boundaries"]}
-    logs = on_root(comm, lambda: {b: io.ForceLog(out_dir, b) for b in bodies}) or {}
-    steps = on_root(comm, io.StepLog, out_dir)
+    logs = on_root(comm, lambda: dict(
+        {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}")) for b in bodies},
+        steps=io.StepLog(out_dir, hist.get("steps")))) or {}
+    history = {b: [(r[1], r[4], r[5]) for r in hist.get(f"forces_{b}", [])] for b in bodies}
+    cfl_rows = hist.get("steps", np.zeros((0, 5)))
+    cfl_max = float(np.max(cfl_rows[:, 2])) if len(cfl_rows) else 0.0
+    cfl_hist = list(cfl_rows[:, 3])
 
     dt, end = solver.dt, case["time"]["end"]
     nsteps = int(round(end / dt))
     if case["time"]["max_steps"]:
         nsteps = min(nsteps, case["time"]["max_steps"])
     if max_steps is not None:
-        nsteps = min(nsteps, max_steps)
-    cfl_max, cfl_hist = 0.0, []
+        nsteps = min(nsteps, s.step + max_steps)
+    ck = case["checkpoint"]
+    out_every = case["output"]["every"]
+    series = None
+    if out_every:
+        series = xdmf.FieldSeries(comm, out_dir, mesh, case["output"]["particles"],
+                                  restart_step=s.step if restart is not None else None)
+        if restart is None:
+            series.write(s)
+    hook = test_hook()
+    stopper = Stopper(comm, wall0, max_wall_time)
+    stopped, ck_last, ck_seconds = None, (s.step if restart is not None else -1), 0.0
+    first_step = s.step
     loop0 = time.perf_counter()
-    history = {b: [] for b in bodies}
+
+    def save():
+        nonlocal ck_last, ck_seconds
+        kill = None
+        if hook and hook[0] == "kill_in_checkpoint" and hook[1] == s.step and comm.rank == hook[2]:
+            kill = lambda stage: os.kill(os.getpid(), signal.SIGKILL)   # noqa: E731
+        with solver.timer("output"):
+            path, ck_seconds = checkpoint.write(comm, out_dir, mesh, solver, s, case, logs,
+                                                ck["keep"], hook=kill)
+        ck_last = s.step
+        say(f"checkpoint {path} ({ck_seconds:.2f} s)")
+
     try:
-        for _ in range(nsteps):
+        while s.step < nsteps:
+            t_step = time.perf_counter()
             V0 = solver.step(s)
             with solver.timer("forces"):
                 for b, body in bodies.items():
                     fx, fy = body.force(s.V.a, V0, s.p.a[:, 0], rho, mu, dt)
                     history[b].append((s.t, fx / qref, fy / qref))
                     if comm.rank == 0:
-                        logs[b].add(s.step, s.t, fx, fy, fx / qref, fy / qref)
+                        logs[f"forces_{b}"].add(s.step, s.t, fx, fy, fx / qref, fy / qref)
             cmax, cmean = solver.cfl(s.V)
             cfl_max = max(cfl_max, cmax)
             cfl_hist.append(cmean)
             solver.check_finite(s)
             alive, expected = solver.balance(s)
             if comm.rank == 0:
-                steps.add(s.step, s.t, cmax, cmean, alive)
+                logs["steps"].add(s.step, s.t, cmax, cmean, alive)
             if alive != expected:
                 raise RunError(f"particle balance broken at step {s.step}: {alive} alive, but "
                                f"seeded {s.seeded} - outflow {s.outflow} - deleted {s.deleted} = "
@@ -76,11 +173,30 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
                 forces = "  ".join(f"{b}: cd {h[-1][1]:+.4f} cl {h[-1][2]:+.4f}"
                                    for b, h in history.items())
                 say(f"step {s.step:6d}  t {s.t:9.4f}  CFL max {cmax:5.2f} mean {cmean:5.3f}  "
-                    f"particles {alive}  {el / s.step:6.3f} s/step  {forces}")
+                    f"particles {alive}  {el / (s.step - first_step):6.3f} s/step  {forces}")
+            if series is not None and s.step % out_every == 0:
+                with solver.timer("output"):
+                    series.write(s)
+            if hook and hook[0] == "signal" and hook[1] == s.step and comm.rank == hook[2]:
+                os.kill(os.getpid(), signal.SIGTERM)
+            if hook and hook[0] == "raise" and hook[1] == s.step and comm.rank == hook[2]:
+                raise RuntimeError(f"test hook: rank {comm.rank} raises after step {s.step}")
+            stopped = stopper.check(time.perf_counter() - t_step, ck_seconds)
+            if (ck["every"] and s.step % ck["every"] == 0) or stopped:
+                save()
+            if stopped:
+                say(f"pfem2mpi: stopped by {stopped} after step {s.step} (t = {s.t:.6g}); "
+                    f"continue with --restart latest")
+                break
+        if ck["at_end"] and ck_last != s.step:
+            save()
+        if series is not None and s.step % out_every != 0:
+            with solver.timer("output"):
+                series.write(s)
     finally:
-        if comm.rank == 0:
-            for lg in list(logs.values()) + [steps]:
-                lg.close()
+        stopper.restore()
+        for lg in logs.values():
+            lg.close()
 
     loop_time = time.perf_counter() - loop0
     stats = {b: statistics([h[0] for h in hist], [h[1] for h in hist], [h[2] for h in hist],
@@ -95,7 +211,9 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
         "particles": alive, "steps": s.step, "time": s.t, "dt": dt,
         "cfl_max": cfl_max, "cfl_mean": float(np.mean(cfl_hist)) if cfl_hist else 0.0,
         "wall_time": time.perf_counter() - wall0, "loop_time": loop_time,
-        "seconds_per_step": loop_time / max(s.step, 1),
+        "seconds_per_step": loop_time / max(s.step - first_step, 1),
+        "first_step": first_step, "restarted_from": ck_path if restart is not None else None,
+        "stopped": stopped,
         "seconds_per_stage": secs,
         "particle_balance": {"seeded": s.seeded, "outflow": s.outflow, "deleted": s.deleted,
                              "alive": alive},
@@ -114,7 +232,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False):
     if comm.rank == 0:
         io.write_summary(out_dir, summary)
         if case["output"]["plot"] and bodies:
-            io.plot_forces(out_dir, logs)
+            io.plot_forces(out_dir, {b: logs[f"forces_{b}"] for b in bodies})
     say(report(summary))
     return summary
 
@@ -138,7 +256,7 @@ def gather_fields(comm, mesh, s, out_dir):
 
 def report(summary):
     """Text table: force statistics beside the case's reference values."""
-    lines = [f"{summary['steps']} steps in {summary['loop_time']:.1f} s "
+    lines = [f"{summary['steps'] - summary.get('first_step', 0)} steps in {summary['loop_time']:.1f} s "
              f"({summary['seconds_per_step']:.3f} s/step), max CFL {summary['cfl_max']:.2f}, "
              f"mean CFL {summary['cfl_mean']:.3f}"]
     ref = summary.get("reference", {})

@@ -1,0 +1,300 @@
+"""HDF5 checkpoints that restart a run exactly, on any number of ranks.
+
+A checkpoint holds everything the next step needs, in the mesh (file) numbering, so that it does
+not depend on the rank count that wrote it:
+
+  /nodes/velocity (N, 2), /nodes/pressure (N,)          V^n, p^n
+  /nodes/velocity_prev, /nodes/acceleration_prev (N, 2) V^{n-1}, a^{n-1} (streamline extrapolation)
+  /particles/x, v (Np, 2), pid, cell (Np,)              sorted by (mesh cell, id)
+  /history/forces_<boundary> (steps, 6), /history/steps (steps, 5)
+                                                        the rows of the CSV files so far
+  attributes: format, version, step, time, dt, the particle balance, solver counters, the
+              mesh fingerprint and sizes, the resolved case (JSON and TOML), the writer's rank count
+
+Atomic: every rank writes to `<name>.h5.tmp` (its own blocks, see h5.py), and rank 0 renames it
+to `<name>.h5` once the file is closed, so a file with a final name is always complete; a crash
+mid-write leaves only a `.tmp` that is never read.  The newest `keep` are kept; `latest` is the
+complete checkpoint with the highest step.
+"""
+import glob
+import json
+import os
+import re
+import time
+
+import numpy as np
+
+from . import h5
+from . import particles as P
+from .config import CaseError, to_toml
+from .parallel import block, block_rank, check_all, exchange, fetch, on_root, records
+
+FORMAT, VERSION = "pfem2mpi-checkpoint", 1
+NAME = re.compile(r"ckpt_(\d+)\.h5$")
+# what a restart may change; every other key of the case must equal the checkpoint's
+MAY_CHANGE = {"name", "time.end", "time.max_steps", "forces.average_from", "forces.smooth_time"}
+MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
+
+
+class CheckpointError(CaseError):
+    """A checkpoint that cannot be used: missing, truncated, foreign, or from another mesh/case."""
+
+
+def directory(out_dir):
+    return os.path.join(out_dir, "checkpoints")
+
+
+def complete(out_dir):
+    """[(step, path)] of the complete checkpoints in out_dir, oldest first."""
+    found = []
+    for p in glob.glob(os.path.join(directory(out_dir), "ckpt_*.h5")):
+        m = NAME.search(p)
+        if m:
+            found.append((int(m.group(1)), p))
+    return sorted(found)
+
+
+def resolve(spec, out_dir):
+    """The checkpoint file named by --restart: a path, or 'latest' in out_dir."""
+    if spec == "latest":
+        found = complete(out_dir)
+        if not found:
+            raise CheckpointError(f"--restart latest: no complete checkpoint in {directory(out_dir)}")
+        return found[-1][1]
+    if os.path.isdir(spec):
+        found = complete(spec) or complete(os.path.dirname(os.path.abspath(spec)))
+        if not found:
+            raise CheckpointError(f"--restart {spec}: no complete checkpoint in that directory")
+        return found[-1][1]
+    if not os.path.isfile(spec):
+        raise CheckpointError(f"checkpoint {spec!r} does not exist")
+    return spec
+
+
+# ----------------------------------------------------------------------------- writing
+def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
+    """Write the checkpoint of state s (collective; sorts s.parts); returns (path, seconds).  logs: rank 0's
+    {boundary: ForceLog} and StepLog (as "steps"), whose rows go in /history.  hook(stage) is a
+    test hook called between the parts of the write."""
+    t0 = time.perf_counter()
+    # the order a restarted run gives its particles, so that both runs go on with the same sums
+    s.parts.sort()
+    N, Nc = mesh.n_nodes, mesh.n_cells
+    n = mesh.n_own_nodes
+    final = os.path.join(directory(out_dir), f"ckpt_{s.step:08d}.h5")
+    tmp = final + ".tmp"
+    if comm.rank == 0:
+        os.makedirs(directory(out_dir), exist_ok=True)
+    comm.Barrier()
+
+    has_prev = s.V_prev is not None
+    Vp = s.V_prev[:n] if has_prev else np.zeros((n, 2))
+    Ap = s.A_prev[:n] if has_prev else np.zeros((n, 2))
+    nodes = records(mid=mesh.node_mid[:n], V=s.V.own, p=s.p.own[:, 0], Vp=Vp, Ap=Ap)
+    nodes = exchange(comm, block_rank(nodes["mid"], N, comm.size), nodes)
+    lo, hi = block(N, comm.size, comm.rank)
+    nodes = nodes[np.argsort(nodes["mid"])]
+    check_all(comm, np.array_equal(nodes["mid"], np.arange(lo, hi)),
+              f"checkpoint: rank {comm.rank} did not receive its block of nodes")
+
+    pt = s.parts
+    prt = records(cell=mesh.cell_gid[pt.cell], pid=pt.pid, x=pt.x, v=pt.v)
+    prt = exchange(comm, block_rank(prt["cell"], Nc, comm.size), prt)
+    prt = prt[np.lexsort((prt["pid"], prt["cell"]))]
+    plo = comm.exscan(len(prt)) or 0
+
+    w = h5.Writer(comm, tmp)
+    try:
+        w.attrs(format=FORMAT, version=VERSION, step=s.step, time=s.t, dt=solver.dt,
+                seeded=s.seeded, outflow=s.outflow, deleted=s.deleted, has_prev=has_prev,
+                fingerprint=mesh.fingerprint, n_nodes=N, n_cells=Nc, ranks=comm.size,
+                case_json=json.dumps(case, sort_keys=True), case_toml=to_toml(case),
+                written=time.strftime("%Y-%m-%d %H:%M:%S"))
+        c = solver.counters
+        w.attrs("counters", substeps=comm.allreduce(c.substeps), overruns=comm.allreduce(c.overruns),
+                empty_nodes=comm.allreduce(c.empty_nodes),
+                backtrack_failed=comm.allreduce(c.backtrack_failed))
+        w.block("nodes/velocity", lo, nodes["V"])
+        w.block("nodes/pressure", lo, nodes["p"])
+        w.block("nodes/velocity_prev", lo, nodes["Vp"])
+        w.block("nodes/acceleration_prev", lo, nodes["Ap"])
+        if hook:
+            hook("nodes")
+        for k in ("x", "v", "pid", "cell"):
+            w.block(f"particles/{k}", plo, prt[k])
+        names = comm.bcast(sorted(logs) if comm.rank == 0 else None, root=0)
+        for name in names:
+            rows = np.array(logs[name].rows, dtype=float) if comm.rank == 0 else None
+            if rows is not None and rows.size == 0:
+                rows = np.zeros((0, len(logs[name].header)))
+            w.root(f"history/{name}", rows)
+    finally:
+        w.close()
+    if comm.rank == 0:
+        fd = os.open(tmp, os.O_RDONLY)
+        os.fsync(fd)
+        os.close(fd)
+        os.replace(tmp, final)
+        for _, old in complete(out_dir)[:-keep]:
+            os.remove(old)
+        for stale in glob.glob(os.path.join(directory(out_dir), "*.h5.tmp")):
+            os.remove(stale)
+    comm.Barrier()
+    return final, time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------- reading
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and k not in ("params", "petsc_options"):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def case_differences(old, new):
+    """Keys (section.key) whose values differ between two resolved cases, except those a
+    restart may change."""
+    a, b = _flat(old), _flat(new)
+    diffs = []
+    for k in sorted(set(a) | set(b)):
+        if k in MAY_CHANGE or k.split(".")[0] in MAY_CHANGE_SECTIONS:
+            continue
+        if json.dumps(a.get(k), sort_keys=True) != json.dumps(b.get(k), sort_keys=True):
+            diffs.append(f"{k}: {a.get(k, '(absent)')!r} in the checkpoint, {b.get(k, '(absent)')!r} now")
+    return diffs
+
+
+def header(path):
+    """The attributes of a checkpoint, checked for format and version (any rank, serially)."""
+    import h5py
+    if not os.path.isfile(path):
+        raise CheckpointError(f"checkpoint {path!r} does not exist")
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+            groups = set(f)
+    except OSError as e:
+        raise CheckpointError(f"checkpoint {path!r} is truncated or not an HDF5 file ({e})") from None
+    if attrs.get("format") != FORMAT:
+        raise CheckpointError(f"{path!r} is an HDF5 file but not a pfem2mpi checkpoint "
+                              f"(no format = {FORMAT!r} attribute)")
+    if int(attrs.get("version", -1)) != VERSION:
+        raise CheckpointError(f"checkpoint {path!r} has format version {attrs.get('version')}; "
+                              f"this pfem2mpi reads version {VERSION}")
+    missing = {"nodes", "particles", "history"} - groups
+    if missing:
+        raise CheckpointError(f"checkpoint {path!r} is incomplete: no {sorted(missing)}")
+    return attrs
+
+
+def check_case(path, attrs, case):
+    """Raise CheckpointError if `case` differs from the checkpoint's in a key that matters."""
+    old = json.loads(attrs["case_json"])
+    diffs = case_differences(old, case)
+    if diffs:
+        raise CheckpointError(f"checkpoint {path!r} was written for another case: " + "; ".join(diffs)
+                              + " (only time.end, time.max_steps, [output], [checkpoint], "
+                              "forces.average_from/smooth_time and [reference] may change)")
+
+
+def check_mesh(path, attrs, mesh):
+    if attrs["fingerprint"] != mesh.fingerprint or int(attrs["n_nodes"]) != mesh.n_nodes:
+        raise CheckpointError(
+            f"checkpoint {path!r} was written for another mesh ({int(attrs['n_nodes'])} nodes, "
+            f"{int(attrs['n_cells'])} cells, fingerprint {attrs['fingerprint']}); this case's mesh "
+            f"has {mesh.n_nodes} nodes, {mesh.n_cells} cells, fingerprint {mesh.fingerprint}")
+
+
+def read(comm, path, mesh, solver, attrs):
+    """The State stored in checkpoint `path` on this run's partition (collective): nodal fields
+    for every local node, and every particle on the rank that owns its cell, sorted by (local
+    cell, id) as the writing run sorted them.  Returns (state, history rows)."""
+    import h5py
+    from .solver import Nodal, State
+
+    N, Nc, n = mesh.n_nodes, mesh.n_cells, mesh.n_own_nodes
+    lo, hi = block(N, comm.size, comm.rank)
+    err = None
+    try:
+        with h5py.File(path, "r") as f:
+            blockvals = np.concatenate([
+                h5.read_block(f["nodes/velocity"], lo, hi),
+                h5.read_block(f["nodes/pressure"], lo, hi)[:, None],
+                h5.read_block(f["nodes/velocity_prev"], lo, hi),
+                h5.read_block(f["nodes/acceleration_prev"], lo, hi)], axis=1)
+            Np = f["particles/pid"].shape[0]
+            plo, phi = block(Np, comm.size, comm.rank)
+            prt = records(**{k: h5.read_block(f[f"particles/{k}"], plo, phi)
+                             for k in ("cell", "pid", "x", "v")})
+            hist = {k: f[f"history/{k}"][...] for k in f["history"]} if comm.rank == 0 else None
+    except (OSError, KeyError, ValueError) as e:
+        err = f"checkpoint {path!r} cannot be read on rank {comm.rank}: it is truncated or damaged ({e})"
+    check_all(comm, err is None, err)
+
+    vals = fetch(comm, mesh.node_mid[:n], lo, blockvals)
+    V, p = Nodal(mesh, 2), Nodal(mesh, 1)
+    V.own[:] = vals[:, 0:2]
+    p.own[:, 0] = vals[:, 2]
+    V.update()
+    p.update()
+    prev = Nodal(mesh, 2)
+    V_prev = A_prev = None
+    if bool(attrs["has_prev"]):
+        prev.own[:] = vals[:, 3:5]
+        prev.update()
+        V_prev = prev.a.copy()
+        prev.own[:] = vals[:, 5:7]
+        prev.update()
+        A_prev = prev.a.copy()
+
+    # particles: to the directory rank of their cell's block, then to the cell's owner
+    nco = mesh.n_own_cells
+    mine = records(cell=mesh.cell_gid[:nco], rank=np.full(nco, comm.rank, dtype=np.int64))
+    mine = exchange(comm, block_rank(mine["cell"], Nc, comm.size), mine)
+    clo, chi = block(Nc, comm.size, comm.rank)
+    owner = np.full(chi - clo, -1, dtype=np.int64)
+    owner[mine["cell"] - clo] = mine["rank"]
+    prt = exchange(comm, block_rank(prt["cell"], Nc, comm.size), prt)
+    ok = bool(((prt["cell"] >= clo) & (prt["cell"] < chi)).all()) and bool((owner >= 0).all())
+    check_all(comm, ok, f"checkpoint {path!r}: particle cells do not match the mesh")
+    prt = exchange(comm, owner[prt["cell"] - clo], prt)
+    gids = mesh.cell_gid[:nco]
+    order = np.argsort(gids)
+    local = order[np.searchsorted(gids[order], prt["cell"])]
+    parts = P.Particles(len(prt), x=prt["x"], v=prt["v"], pid=prt["pid"], cell=local)
+    parts.sort()
+    total = comm.allreduce(len(parts))
+    check_all(comm, total == Np, f"checkpoint {path!r}: {Np} particles stored but {total} placed")
+
+    s = State(V, p, parts, t=float(attrs["time"]), step=int(attrs["step"]), V_prev=V_prev,
+              A_prev=A_prev, seeded=int(attrs["seeded"]), outflow=int(attrs["outflow"]),
+              deleted=int(attrs["deleted"]))
+    return s, hist
+
+
+def restore_counters(comm, path, solver):
+    """The solver counters summed over ranks at the checkpoint go to rank 0 (the summary sums)."""
+    import h5py
+    if comm.rank == 0:
+        with h5py.File(path, "r") as f:
+            c = dict(f["counters"].attrs)
+        solver.counters.substeps = int(c["substeps"])
+        solver.counters.overruns = int(c["overruns"])
+        solver.counters.empty_nodes = int(c["empty_nodes"])
+        solver.counters.backtrack_failed = int(c["backtrack_failed"])
+
+
+def open_checkpoint(comm, spec, out_dir, case):
+    """Resolve --restart, check the header and the case on rank 0; returns (path, attrs) on every
+    rank or raises RunError with the reason on every rank."""
+    def go():
+        path = resolve(spec, out_dir)
+        attrs = header(path)
+        check_case(path, attrs, case)
+        return path, {k: (v.item() if hasattr(v, "item") else v) for k, v in attrs.items()}
+    res = on_root(comm, go)
+    return comm.bcast(res, root=0)

@@ -1,0 +1,206 @@
+"""Field output for ParaView: an XDMF 3 time series over one HDF5 file, written by all ranks.
+
+  fields.h5    /mesh/points (N, 2), /mesh/cells (Nc, 3)      written once, mesh (file) numbering
+               /step_<n>/velocity (N, 3), pressure (N,), vorticity (N,)    one group per output
+  fields.xdmf  a temporal collection of those groups (rewritten after every output)
+  particles.h5 / particles.xdmf (output.particles = true): /step_<n>/x (Np, 3), v (Np, 3), id
+               as a Polyvertex point cloud per output
+
+Every rank writes its block of every dataset (h5.py), so no rank ever holds the whole mesh.
+Velocity has a zero third component because ParaView's vector filters expect three.
+Open fields.xdmf in ParaView with the "Xdmf3 Reader" (or "Xdmf3 Reader (Top Level Partition)"),
+or read it with meshio.xdmf.TimeSeriesReader.
+"""
+import os
+
+import h5py
+import numpy as np
+from petsc4py import PETSc
+
+from . import h5
+from .io import write_atomic
+from .parallel import block, block_rank, exchange, ghost_vec, records, sum_ghosts
+
+
+def _node_block(comm, mesh, values):
+    """Owned nodal values -> this rank's block of the mesh numbering."""
+    n = mesh.n_own_nodes
+    r = records(mid=mesh.node_mid[:n], val=values[:n])
+    r = exchange(comm, block_rank(r["mid"], mesh.n_nodes, comm.size), r)
+    return block(mesh.n_nodes, comm.size, comm.rank)[0], r["val"][np.argsort(r["mid"])]
+
+
+def nodal_vorticity(mesh, V):
+    """Vorticity dv/dx - du/dy per node: the area-weighted mean of the cell values around it."""
+    nco = mesh.n_own_cells
+    g = mesh.grad[:nco]
+    Vc = V[mesh.cells[:nco]]                                     # (nco, 3, 2)
+    w = (g[:, :, 0] * Vc[:, :, 1] - g[:, :, 1] * Vc[:, :, 0]).sum(axis=1)
+    acc = ghost_vec(mesh.comm, mesh.n_own_nodes, mesh.n_nodes,
+                    mesh.ghost_nodes.astype(PETSc.IntType), 2)
+    with acc.localForm() as lf:
+        a = lf.getArray().reshape(-1, 2)
+        a[:] = 0.0
+        np.add.at(a[:, 0], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco] * w, 3))
+        np.add.at(a[:, 1], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco], 3))
+    sum_ghosts(acc)
+    with acc.localForm() as lf:
+        a = lf.getArray().reshape(-1, 2)
+        out = a[:, 0] / a[:, 1]
+    acc.destroy()
+    return out
+
+
+def _item(path, dims, kind):
+    typ, prec = {"f": ("Float", 8), "i": ("Int", 8)}[kind]
+    d = " ".join(str(x) for x in dims)
+    return (f'<DataItem Dimensions="{d}" DataType="{typ}" Precision="{prec}" Format="HDF">'
+            f'{path}</DataItem>')
+
+
+class FieldSeries:
+    """fields.xdmf/fields.h5 (and particles.xdmf/.h5); `restart_step`: keep the outputs up to it
+    and drop any later ones, which the restarted run will write again."""
+
+    def __init__(self, comm, out_dir, mesh, particles=False, restart_step=None):
+        self.comm, self.mesh, self.particles = comm, mesh, particles
+        self.path = os.path.join(out_dir, "fields.h5")
+        self.xdmf = os.path.join(out_dir, "fields.xdmf")
+        self.ppath = os.path.join(out_dir, "particles.h5")
+        self.pxdmf = os.path.join(out_dir, "particles.xdmf")
+        self.entries, self.pentries = [], []
+        fresh = restart_step is None or not comm.bcast(os.path.isfile(self.path), root=0)
+        if fresh:
+            self._write_mesh()
+        else:
+            self.entries = self._truncate(self.path, restart_step)
+            if particles and comm.bcast(os.path.isfile(self.ppath), root=0):
+                self.pentries = self._truncate(self.ppath, restart_step)
+            self._write_xdmf()
+        if particles and (fresh or not comm.bcast(os.path.isfile(self.ppath), root=0)):
+            h5.Writer(comm, self.ppath).close()
+
+    def _write_mesh(self):
+        mesh, comm = self.mesh, self.comm
+        lo, pts = _node_block(comm, mesh, mesh.points)
+        nco = mesh.n_own_cells
+        c = records(gid=mesh.cell_gid[:nco], conn=mesh.node_mid[mesh.cells[:nco]])
+        c = exchange(comm, block_rank(c["gid"], mesh.n_cells, comm.size), c)
+        clo = block(mesh.n_cells, comm.size, comm.rank)[0]
+        w = h5.Writer(comm, self.path)
+        try:
+            w.block("mesh/points", lo, pts)
+            w.block("mesh/cells", clo, c["conn"][np.argsort(c["gid"])].astype(np.int64))
+        finally:
+            w.close()
+
+    def _truncate(self, path, step):
+        """Delete the output groups after `step`; returns [(step, time, count)] of those kept."""
+        w = h5.Writer(self.comm, path, mode="a")
+        try:
+            kept = []
+            for g in w.names("/"):
+                if not g.startswith("step_"):
+                    continue
+                n = int(g[5:])
+                if n > step:
+                    w.delete(g)
+                else:
+                    kept.append(n)
+        finally:
+            w.close()
+        out = None
+        if self.comm.rank == 0:
+            with h5py.File(path, "r") as f:
+                out = [(n, float(f[f"step_{n:08d}"].attrs["time"]),
+                        int(f[f"step_{n:08d}"].attrs.get("count", 0))) for n in sorted(kept)]
+        return self.comm.bcast(out, root=0)
+
+    def write(self, s):
+        """Append the fields (and particles) of state s; collective."""
+        comm, mesh = self.comm, self.mesh
+        g = f"step_{s.step:08d}"
+        V3 = np.zeros((len(mesh.points), 3))
+        V3[:, :2] = s.V.a
+        lo, vb = _node_block(comm, mesh, V3)
+        _, pb = _node_block(comm, mesh, s.p.a[:, 0])
+        _, wb = _node_block(comm, mesh, nodal_vorticity(mesh, s.V.a))
+        w = h5.Writer(comm, self.path, mode="a")
+        try:
+            if g in w.names("/"):
+                w.delete(g)
+            w.attrs(g, time=s.t, step=s.step)
+            w.block(f"{g}/velocity", lo, vb)
+            w.block(f"{g}/pressure", lo, pb)
+            w.block(f"{g}/vorticity", lo, wb)
+        finally:
+            w.close()
+        self.entries.append((s.step, s.t, 0))
+        if self.particles:
+            pt = s.parts
+            x3, v3 = np.zeros((len(pt), 3)), np.zeros((len(pt), 3))
+            x3[:, :2], v3[:, :2] = pt.x, pt.v
+            r = records(cell=mesh.cell_gid[pt.cell], pid=pt.pid, x=x3, v=v3)
+            r = exchange(comm, block_rank(r["cell"], mesh.n_cells, comm.size), r)
+            r = r[np.lexsort((r["pid"], r["cell"]))]
+            plo = comm.exscan(len(r)) or 0
+            n = comm.allreduce(len(r))
+            w = h5.Writer(comm, self.ppath, mode="a")
+            try:
+                if g in w.names("/"):
+                    w.delete(g)
+                w.attrs(g, time=s.t, step=s.step, count=n)
+                w.block(f"{g}/x", plo, r["x"])
+                w.block(f"{g}/v", plo, r["v"])
+                w.block(f"{g}/id", plo, r["pid"])
+            finally:
+                w.close()
+            self.pentries.append((s.step, s.t, n))
+        self._write_xdmf()
+
+    def _write_xdmf(self):
+        if self.comm.rank != 0:
+            return
+        N, Nc = self.mesh.n_nodes, self.mesh.n_cells
+        f = os.path.basename(self.path)
+        grids = []
+        for step, t, _ in self.entries:
+            g = f"step_{step:08d}"
+            grids.append(
+                f'  <Grid Name="{g}" GridType="Uniform">\n'
+                f'   <Time Value="{t!r}"/>\n'
+                f'   <Topology TopologyType="Triangle" NumberOfElements="{Nc}" NodesPerElement="3">\n'
+                f'    {_item(f"{f}:/mesh/cells", (Nc, 3), "i")}\n   </Topology>\n'
+                f'   <Geometry GeometryType="XY">\n    {_item(f"{f}:/mesh/points", (N, 2), "f")}\n'
+                f'   </Geometry>\n'
+                f'   <Attribute Name="velocity" AttributeType="Vector" Center="Node">\n'
+                f'    {_item(f"{f}:/{g}/velocity", (N, 3), "f")}\n   </Attribute>\n'
+                f'   <Attribute Name="pressure" AttributeType="Scalar" Center="Node">\n'
+                f'    {_item(f"{f}:/{g}/pressure", (N,), "f")}\n   </Attribute>\n'
+                f'   <Attribute Name="vorticity" AttributeType="Scalar" Center="Node">\n'
+                f'    {_item(f"{f}:/{g}/vorticity", (N,), "f")}\n   </Attribute>\n'
+                f'  </Grid>')
+        write_atomic(self.xdmf, _document("fields", grids))
+        if self.particles:
+            f = os.path.basename(self.ppath)
+            grids = []
+            for step, t, n in self.pentries:
+                g = f"step_{step:08d}"
+                grids.append(
+                    f'  <Grid Name="{g}" GridType="Uniform">\n'
+                    f'   <Time Value="{t!r}"/>\n'
+                    f'   <Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1"/>\n'
+                    f'   <Geometry GeometryType="XYZ">\n    {_item(f"{f}:/{g}/x", (n, 3), "f")}\n'
+                    f'   </Geometry>\n'
+                    f'   <Attribute Name="velocity" AttributeType="Vector" Center="Node">\n'
+                    f'    {_item(f"{f}:/{g}/v", (n, 3), "f")}\n   </Attribute>\n'
+                    f'   <Attribute Name="id" AttributeType="Scalar" Center="Node">\n'
+                    f'    {_item(f"{f}:/{g}/id", (n,), "i")}\n   </Attribute>\n'
+                    f'  </Grid>')
+            write_atomic(self.pxdmf, _document("particles", grids))
+
+
+def _document(name, grids):
+    return ('<?xml version="1.0"?>\n<Xdmf Version="3.0">\n <Domain>\n'
+            f'  <Grid Name="{name}" GridType="Collection" CollectionType="Temporal">\n'
+            + "\n".join(grids) + "\n  </Grid>\n </Domain>\n</Xdmf>\n")
