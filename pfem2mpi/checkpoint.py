@@ -71,6 +71,12 @@ def resolve(spec, out_dir):
     return spec
 
 
+def belongs_to(path, out_dir):
+    """Is checkpoint `path` one of out_dir's?"""
+    d = directory(out_dir)
+    return os.path.isdir(d) and os.path.samefile(os.path.dirname(os.path.abspath(path)), d)
+
+
 # ----------------------------------------------------------------------------- writing
 def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     """Write the checkpoint of state s (collective; sorts s.parts); returns (path, seconds).  logs: rank 0's

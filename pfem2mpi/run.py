@@ -132,7 +132,10 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
             series.write(s)
     hook = test_hook()
     stopper = Stopper(comm, wall0, max_wall_time)
-    stopped, ck_last, ck_seconds = None, (s.step if restart is not None else -1), 0.0
+    # a restart does not write again the checkpoint it started from (but one into another
+    # run directory gets its own copy at the end)
+    here = restart is not None and checkpoint.belongs_to(ck_path, out_dir)
+    stopped, ck_last, ck_seconds = None, (s.step if here else -1), 0.0
     first_step = s.step
     loop0 = time.perf_counter()
 

@@ -1,0 +1,265 @@
+"""Checkpoints, restarts and the XDMF field series (DFG 2D-2 on a coarse mesh, dt 0.01).
+
+Tolerances
+- Same rank count: a restarted run continues the uninterrupted one to 1e-12 relative in forces
+  and fields.  On 1 rank it is bitwise identical (asserted).  On 2 ranks two identical runs
+  already differ by ~1e-15 relative: MUMPS's parallel factorisation is not bitwise reproducible
+  run to run (with -pc_factor_mat_solver_type superlu_dist two runs are identical).
+- Across rank counts: the particle set after a restart is identical (ids, positions,
+  velocities, bitwise) and forces over the next steps agree to 1e-10 relative (measured ~1e-15,
+  the round-off of parallel sums, as in test_mpi).
+"""
+import json
+import os
+import shutil
+import xml.etree.ElementTree as ET
+
+import h5py
+import numpy as np
+import pytest
+
+from pfem2mpi.io import read_forces
+
+from conftest import ROOT, mpirun
+
+CASE = os.path.join(ROOT, "cases", "dfg_2d2.toml")
+COARSE = ["--set", "mesh.params.size=0.04", "--set", "mesh.params.cylinder_size=0.01",
+          "--set", "mesh.params.wake_size=0.02", "--set", "time.dt=0.01", "--quiet"]
+N = 6      # restart after N of 2N steps
+
+
+def run(n, out, *args, env=None, check=True):
+    r = mpirun(n, [CASE, "--out", str(out)] + COARSE + list(args), env=env, timeout=300)
+    if check:
+        assert r.returncode == 0, r.stderr[-3000:]
+    return r
+
+
+def ckpt(out, step):
+    return os.path.join(out, "checkpoints", f"ckpt_{step:08d}.h5")
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt")
+    os.environ.setdefault("PFEM2MPI_CACHE", str(d / "cache"))
+    return d
+
+
+@pytest.fixture(scope="module")
+def reference(base):
+    """2N uninterrupted steps on 1 and 2 ranks, checkpoints every N, fields every 4 steps."""
+    out = {}
+    for n in (1, 2):
+        d = base / f"ref{n}"
+        run(n, d, "--steps", str(2 * N), "--set", f"checkpoint.every={N}", "--set",
+            "checkpoint.keep=5", "--set", "output.every=4", "--set", "output.particles=true")
+        out[n] = d
+    return out
+
+
+def forces(d):
+    f = read_forces(os.path.join(d, "forces_cylinder.csv"))
+    return {k: np.array(v) for k, v in f.items()}
+
+
+def assert_close(a, b, rtol, exact=False):
+    for k in ("fx", "fy", "cd", "cl"):
+        if exact:
+            assert np.array_equal(a[k], b[k]), k
+        else:
+            assert np.abs(a[k] - b[k]).max() <= rtol * np.abs(a[k]).max(), k
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+def test_exact_continuation_same_rank_count(reference, base, n):
+    d = base / f"cont{n}"
+    run(n, d, "--restart", ckpt(reference[n], N), "--steps", str(N), "--set",
+        f"checkpoint.every={N}")
+    a, b = forces(reference[n]), forces(d)
+    # the CSV is continued: every step once, in order
+    assert np.array_equal(b["step"], np.arange(1, 2 * N + 1))
+    assert np.array_equal(a["time"], b["time"])
+    assert_close(a, b, 1e-12, exact=(n == 1))
+    fa, fb = np.load(reference[n] / "fields.npz"), np.load(d / "fields.npz")
+    for k in ("velocity", "pressure"):
+        err = np.abs(fa[k] - fb[k]).max() / np.abs(fa[k]).max()
+        assert err <= (0.0 if n == 1 else 1e-12), (k, err)
+    sa = json.loads((reference[n] / "summary.json").read_text())
+    sb = json.loads((d / "summary.json").read_text())
+    assert sa["particle_balance"] == sb["particle_balance"]
+    assert sb["first_step"] == N and sb["steps"] == 2 * N
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("src,dst", [(2, 1), (1, 2), (2, 3)])
+def test_restart_across_rank_counts(reference, base, src, dst):
+    # the state as the new partition holds it, written back at once: the same particles
+    d0 = base / f"load{src}to{dst}"
+    run(dst, d0, "--restart", ckpt(reference[src], N), "--steps", "0")
+    with h5py.File(ckpt(reference[src], N)) as a, h5py.File(ckpt(d0, N)) as b:
+        assert b.attrs["ranks"] == dst and a.attrs["ranks"] == src
+        assert a["particles/pid"].shape[0] > 10000
+        for k in ("particles/pid", "particles/cell", "particles/x", "particles/v",
+                  "nodes/velocity", "nodes/pressure", "nodes/velocity_prev",
+                  "nodes/acceleration_prev"):
+            assert np.array_equal(a[k][...], b[k][...]), k
+        for k in ("seeded", "outflow", "deleted", "step", "time"):
+            assert a.attrs[k] == b.attrs[k], k
+    # and the next N steps agree with the source run's
+    d = base / f"cont{src}to{dst}"
+    run(dst, d, "--restart", ckpt(reference[src], N), "--steps", str(N))
+    assert_close(forces(reference[src]), forces(d), 1e-10)
+
+
+@pytest.mark.mpi
+def test_sigkill_during_checkpoint_write_restarts_from_previous(reference, base):
+    d = base / "killed"
+    r = run(2, d, "--steps", str(2 * N), "--set", "checkpoint.every=4", check=False,
+            env={"PFEM2MPI_TEST_HOOK": "kill_in_checkpoint:8:0"})
+    assert r.returncode != 0
+    assert os.path.exists(ckpt(d, 8) + ".tmp") and not os.path.exists(ckpt(d, 8))
+    assert os.path.exists(ckpt(d, 4))
+    assert len(forces(d)["step"]) == 8           # flushed every step up to the kill
+    r = run(2, d, "--restart", "latest", "--steps", str(2 * N - 4), "--set", "checkpoint.every=4")
+    f = forces(d)
+    assert np.array_equal(f["step"], np.arange(1, 2 * N + 1))   # no duplicate, no gap
+    assert_close(forces(reference[2]), f, 1e-10)
+    assert sorted(os.listdir(d / "checkpoints")) == ["ckpt_00000008.h5", "ckpt_00000012.h5"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+def test_sigterm_writes_checkpoint_and_stops(base, n):
+    d = base / f"sigterm{n}"
+    r = run(n, d, "--steps", "50", check=False, env={"PFEM2MPI_TEST_HOOK": f"signal:3:{n - 1}"})
+    assert r.returncode == 128 + 15, r.stderr[-2000:]
+    s = json.loads((d / "summary.json").read_text())
+    assert s["stopped"] == "signal SIGTERM" and s["steps"] == 3
+    assert os.path.exists(ckpt(d, 3))
+    assert len(forces(d)["step"]) == 3
+
+
+@pytest.mark.mpi
+def test_max_wall_time_stops_with_checkpoint(base):
+    d = base / "walltime"
+    run(2, d, "--steps", "500", "--max-wall-time", "00:00:01")
+    s = json.loads((d / "summary.json").read_text())
+    assert s["stopped"].startswith("--max-wall-time") and s["steps"] == 1
+    assert os.path.exists(ckpt(d, 1))
+
+
+@pytest.mark.mpi
+def test_keeps_newest_k(base):
+    d = base / "keep"
+    run(1, d, "--steps", "7", "--set", "checkpoint.every=2", "--set", "checkpoint.keep=2")
+    # every 2 steps, then one at the end (step 7): the newest two remain
+    assert sorted(os.listdir(d / "checkpoints")) == ["ckpt_00000006.h5", "ckpt_00000007.h5"]
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_xdmf_series_reads_with_meshio(reference, n):
+    import meshio
+    d = reference[n]
+    fields = np.load(d / "fields.npz")
+    with meshio.xdmf.TimeSeriesReader(str(d / "fields.xdmf")) as r:
+        points, cells = r.read_points_cells()
+        assert r.num_steps == 4                      # steps 0, 4, 8, 12
+        assert np.array_equal(points, fields["points"])
+        assert np.array_equal(cells[0].data, fields["cells"])
+        times = []
+        for k in range(r.num_steps):
+            t, pd, _ = r.read_data(k)
+            times.append(t)
+        assert np.allclose(times, [0.0, 0.04, 0.08, 0.12])
+        assert np.array_equal(pd["velocity"][:, :2], fields["velocity"])
+        assert np.all(pd["velocity"][:, 2] == 0.0)
+        assert np.array_equal(pd["pressure"], fields["pressure"])
+        assert np.isfinite(pd["vorticity"]).all() and np.abs(pd["vorticity"]).max() > 10.0
+    # the particles: a point cloud per output with the final count
+    s = json.loads((d / "summary.json").read_text())
+    grids = ET.parse(d / "particles.xdmf").getroot().findall(".//Grid[@GridType='Uniform']")
+    assert len(grids) == 4
+    assert int(grids[-1].find("Topology").get("NumberOfElements")) == s["particles"]
+    with h5py.File(d / "particles.h5") as f:
+        assert f["step_00000012/x"].shape == (s["particles"], 3)
+        assert len(np.unique(f["step_00000012/id"][...])) == s["particles"]
+
+
+@pytest.mark.mpi
+def test_restart_continues_the_xdmf_series(reference, base):
+    d = base / "xdmf_cont"
+    shutil.copytree(reference[2], d)
+    run(2, d, "--restart", ckpt(d, N), "--steps", str(N), "--set", "output.every=4",
+        "--set", "output.particles=true")
+    import meshio
+    with meshio.xdmf.TimeSeriesReader(str(d / "fields.xdmf")) as r:
+        r.read_points_cells()
+        times = [r.read_data(k)[0] for k in range(r.num_steps)]
+    assert np.allclose(times, [0.0, 0.04, 0.08, 0.12])      # 8 and 12 written again, once
+    with h5py.File(d / "fields.h5") as f:
+        assert sorted(k for k in f if k.startswith("step_")) == [
+            f"step_{k:08d}" for k in (0, 4, 8, 12)]
+
+
+# ----------------------------------------------------------------------------- bad checkpoints
+def _snapshot(d):
+    return {p: (os.path.getsize(os.path.join(d, p)), os.path.getmtime(os.path.join(d, p)))
+            for p in os.listdir(d) if os.path.isfile(os.path.join(d, p))}
+
+
+@pytest.fixture(scope="module")
+def bad_files(reference, base):
+    src = ckpt(reference[1], N)
+    raw = open(src, "rb").read()
+    files = {"truncated": base / "truncated.h5", "foreign": base / "foreign.h5"}
+    files["truncated"].write_bytes(raw[:len(raw) // 2])
+    with h5py.File(files["foreign"], "w") as f:
+        f["data"] = np.arange(3)
+    files["missing"] = base / "missing.h5"
+    return files
+
+
+BAD = {
+    "missing": ([], "does not exist"),
+    "truncated": ([], "truncated"),
+    "foreign": ([], "not a pfem2mpi checkpoint"),
+    "other case": (["--set", "fluid.viscosity=0.002"], "another case: fluid.viscosity"),
+}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("what", sorted(BAD))
+def test_bad_checkpoint_clear_error_nothing_overwritten(reference, bad_files, base, what, n):
+    out = base / f"ref{n}"
+    before = _snapshot(out)
+    path = ckpt(reference[1], N) if what == "other case" else bad_files[what]
+    extra, message = BAD[what]
+    r = run(n, out, "--restart", str(path), *extra, check=False)
+    assert r.returncode == 2
+    assert message in r.stderr, r.stderr[-2000:]
+    assert _snapshot(out) == before
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+def test_checkpoint_of_another_mesh(base, tmp_path, n):
+    from pfem2mpi import geometry
+    mesh = tmp_path / "m.msh"
+    params = {"size": 0.04, "cylinder_size": 0.01, "wake_size": 0.02}
+    geometry.generate("dfg", params, str(mesh))
+    text = open(CASE).read().replace(
+        'generator = "dfg"\nparams = { size = 0.02, cylinder_size = 0.004, wake_size = 0.008 }',
+        f'file = "{mesh}"')
+    case = tmp_path / "case.toml"
+    case.write_text(text)
+    args = ["--set", "time.dt=0.01", "--quiet"]
+    d = tmp_path / "run"
+    r = mpirun(n, [str(case), "--out", str(d), "--steps", "2"] + args)
+    assert r.returncode == 0, r.stderr[-2000:]
+    geometry.generate("dfg", dict(params, size=0.05), str(mesh))     # the file changes
+    r = mpirun(n, [str(case), "--out", str(d), "--restart", "latest"] + args)
+    assert r.returncode == 2
+    assert "written for another mesh" in r.stderr, r.stderr[-2000:]
