@@ -55,18 +55,25 @@ class BoundaryConditions:
         return mask
 
 
+def check_names(names, case, where="the mesh"):
+    """Every [boundary.<name>] of the case is a physical group of the mesh, and every physical
+    group has a condition."""
+    given = case["boundary"]
+    missing = [n for n in given if n not in names]
+    if missing:
+        raise RunError(f"boundary {missing} named in the case is not a physical group of "
+                       f"{where}; the mesh has {names}")
+    unset = [n for n in names if n not in given]
+    if unset:
+        raise RunError(f"mesh boundary {unset} of {where} has no condition in the case; "
+                       f"add [boundary.{unset[0]}] with velocity or pressure")
+
+
 def setup(mesh, case):
     """Match the case's boundaries with the mesh's physical names and build the node sets."""
     names = mesh.names
     given = case["boundary"]
-    missing = [n for n in given if n not in names]
-    if missing:
-        raise RunError(f"boundary {missing} named in the case is not a physical group of the mesh; "
-                       f"the mesh has {names}")
-    unset = [n for n in names if n not in given]
-    if unset:
-        raise RunError(f"mesh boundary {unset} has no condition in the case; "
-                       f"add [boundary.{unset[0]}] with velocity or pressure")
+    check_names(names, case)
 
     nl = len(mesh.points)
     which = np.full(nl, -1, dtype=np.int64)

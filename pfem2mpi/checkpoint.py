@@ -32,7 +32,8 @@ from .parallel import block, block_rank, check_all, exchange, fetch, on_root, re
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
 NAME = re.compile(r"ckpt_(\d+)\.h5$")
 # what a restart may change; every other key of the case must equal the checkpoint's
-MAY_CHANGE = {"name", "time.end", "time.max_steps", "forces.average_from", "forces.smooth_time"}
+MAY_CHANGE = {"name", "time.end", "time.max_steps", "time.dt", "time.max_cfl",
+              "forces.average_from", "forces.smooth_time"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
 
 
@@ -203,8 +204,9 @@ def check_case(path, attrs, case):
     diffs = case_differences(old, case)
     if diffs:
         raise CheckpointError(f"checkpoint {path!r} was written for another case: " + "; ".join(diffs)
-                              + " (only time.end, time.max_steps, [output], [checkpoint], "
-                              "forces.average_from/smooth_time and [reference] may change)")
+                              + " (only time.end, time.max_steps, time.dt, time.max_cfl, [output], "
+                              "[checkpoint], forces.average_from/smooth_time and [reference] may "
+                              "change)")
 
 
 def check_mesh(path, attrs, mesh):

@@ -1,11 +1,30 @@
-"""Command line: `python -m pfem2mpi CASE.toml [--out DIR] [--set section.key=value ...]`."""
+"""Command line: `python -m pfem2mpi CASE.toml [--out DIR] [--set section.key=value ...]` runs a
+case; `python -m pfem2mpi check CASE.toml` validates it and says what a run would do."""
 import argparse
 import os
 import sys
 
 
+def _rank():
+    """This process's MPI rank from the launcher's environment (before MPI is initialised)."""
+    for k in ("OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID"):
+        if k in os.environ:
+            return int(os.environ[k])
+    return 0
+
+
+class Parser(argparse.ArgumentParser):
+    """Command-line errors are printed by rank 0 only; every rank exits with status 2."""
+
+    def error(self, message):
+        if _rank() == 0:
+            self.print_usage(sys.stderr)
+            print(f"{self.prog}: error: {message}", file=sys.stderr, flush=True)
+        sys.exit(2)
+
+
 def parser():
-    p = argparse.ArgumentParser(prog="python -m pfem2mpi",
+    p = Parser(prog="python -m pfem2mpi",
                                 description="Fixed-mesh PFEM-2 incompressible flow solver (MPI).")
     p.add_argument("case", help="case file (TOML)")
     p.add_argument("--out", help="run directory (default results/<case name>)")
@@ -34,8 +53,50 @@ def wall_time(text):
     return sec
 
 
+def check_parser():
+    p = Parser(prog="python -m pfem2mpi check",
+                                description="Validate a case and its mesh and print what a run "
+                                            "would do, without running it.")
+    p.add_argument("case", help="case file (TOML)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    p.add_argument("--ranks", type=int, default=None,
+                   help="show the METIS partition for this many ranks (default: the MPI size)")
+    return p
+
+
+def check(argv):
+    args = check_parser().parse_args(argv)
+    from mpi4py import MPI
+
+    from .config import CaseError, load_case
+    from .parallel import RunError, abort_on_exception, on_root
+    from .preflight import describe
+
+    comm = MPI.COMM_WORLD
+    abort_on_exception(comm)
+    try:
+        def go():
+            case = load_case(args.case, args.set)
+            return describe(case, args.ranks or comm.size)
+        report = on_root(comm, go)
+    except (RunError, CaseError) as e:
+        if comm.rank == 0:
+            print(f"pfem2mpi check: error: {e}", file=sys.stderr, flush=True)
+        return 2
+    if comm.rank == 0:
+        print(report, flush=True)
+    return 0
+
+
 def main(argv=None):
-    args, petsc_args = parser().parse_known_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["check"]:
+        return check(argv[1:])
+    p = parser()
+    args, petsc_args = p.parse_known_args(argv)
+    typos = [a for a in petsc_args if a.startswith("--")]
+    if typos:      # PETSc options have one dash: a double-dash unknown is a mistyped option
+        p.error(f"unrecognised option(s) {' '.join(typos)}")
     # PETSc options (-vel_pc_type ..., -log_view) go to PETSc
     import petsc4py
     petsc4py.init([sys.argv[0]] + petsc_args)

@@ -34,6 +34,7 @@ SCHEMA = {
         "dt": (float, REQUIRED),
         "end": (float, REQUIRED),
         "max_steps": (int, 0),            # 0: no limit
+        "max_cfl": (float, 40.0),         # stop (a blow-up) when the max CFL exceeds this
     },
     "particles": {
         "min_per_subelement": (int, 1),
@@ -175,6 +176,8 @@ def validate(raw, source="<case>"):
     t = case["time"]
     if not t["dt"] > 0:
         raise CaseError(f"{source}: time.dt = {t['dt']}: must be positive")
+    if not t["max_cfl"] > 0:
+        raise CaseError(f"{source}: time.max_cfl = {t['max_cfl']}: must be positive")
     if not t["end"] > 0:
         raise CaseError(f"{source}: time.end = {t['end']}: must be positive")
     p = case["particles"]
@@ -251,6 +254,8 @@ def validate(raw, source="<case>"):
 
 def load_case(path, overrides=()):
     """Read, override and validate a case file.  Mesh paths are made absolute."""
+    if os.path.isdir(path):
+        raise CaseError(f"case file {path!r} is a directory, not a TOML file")
     if not os.path.isfile(path):
         raise CaseError(f"case file {path!r} does not exist")
     try:
@@ -258,12 +263,19 @@ def load_case(path, overrides=()):
             raw = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise CaseError(f"{path}: malformed TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise CaseError(f"{path}: cannot be read: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except OSError as e:
-        raise CaseError(f"{path}: cannot be read: {e}") from None
+        raise CaseError(f"{path}: cannot be read: {e.strerror or e}") from None
     raw = apply_overrides(raw, [parse_override(o) for o in overrides])
     case = validate(raw, path)
     if case["mesh"]["file"] is not None:
-        case["mesh"]["file"] = os.path.abspath(os.path.join(os.path.dirname(path), case["mesh"]["file"]))
+        mf = os.path.abspath(os.path.join(os.path.dirname(path), case["mesh"]["file"]))
+        if not os.path.isfile(mf):
+            raise CaseError(f"{path}: mesh.file = {case['mesh']['file']!r}: {mf} does not exist")
+        if not os.access(mf, os.R_OK):
+            raise CaseError(f"{path}: mesh.file = {case['mesh']['file']!r}: {mf} cannot be read")
+        case["mesh"]["file"] = mf
     return case
 
 

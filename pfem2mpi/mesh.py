@@ -159,7 +159,28 @@ def orient(gm, where="mesh"):
                        f"with nodes {gm.cells[c].tolist()}")
     neg = a2 < 0
     gm.cells[neg] = gm.cells[neg][:, [0, 2, 1]]
+    check_folds(gm, where)
     return gm
+
+
+def check_folds(gm, where="mesh"):
+    """Reject inverted (folded) triangles: once every triangle is counter-clockwise, the two
+    triangles sharing an edge must lie on opposite sides of it.  (A clockwise triangle alone is
+    only a vertex ordering, which orient() fixes; an overlap is a broken mesh.)"""
+    nbr, _ = neighbours(gm.cells, len(gm.points))
+    c, k = np.nonzero(nbr >= 0)
+    d = nbr[c, k]
+    a, b = gm.cells[c, (k + 1) % 3], gm.cells[c, (k + 2) % 3]     # edge a -> b, cell c on its left
+    other = gm.cells[d].sum(axis=1) - a - b                        # d's vertex off the edge
+    pa, pb, po = gm.points[a], gm.points[b], gm.points[other]
+    side = (pb[:, 0] - pa[:, 0]) * (po[:, 1] - pa[:, 1]) - (pb[:, 1] - pa[:, 1]) * (po[:, 0] - pa[:, 0])
+    bad = side >= 0
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        cells = sorted({int(x) for x in np.concatenate([c[bad], d[bad]])})
+        raise RunError(f"{where}: {len(cells)} inverted (folded) triangle(s): cells {int(c[i])} and "
+                       f"{int(d[i])} overlap across the edge between nodes {int(a[i])} and {int(b[i])} "
+                       f"near {((pa[i] + pb[i]) / 2).round(6).tolist()}")
 
 
 def mesh_source(case, cache_dir=None):
@@ -375,8 +396,10 @@ def load_mesh(comm, case, with_dmplex=True):
     from .parallel import check_all
 
     def build():
+        from .boundary import check_names
         path = mesh_source(case)
         gm = read_gmsh(path, case["mesh"]["size_factor"])
+        check_names(gm.names, case, path)
         part = metis_partition(gm.cells, len(gm.points), comm.size)
         return gm, part, split(gm, comm.size, part)
 

@@ -237,6 +237,31 @@ def subelement(x, cell, bary):
 
 
 @njit(cache=True)
+def audit(x, cell, bary, n_own_cells, tol):
+    """Invariants of the particle set after a step: every particle sits in an owned cell and
+    inside it (barycentric coordinates >= -tol), and the count per sub-element.  Returns
+    (index of the first bad particle or -1, counts (n_own_cells, 3))."""
+    counts = np.zeros((n_own_cells, 3), dtype=np.int64)
+    bad = -1
+    for p in range(len(cell)):
+        c = cell[p]
+        if c < 0 or c >= n_own_cells:
+            if bad < 0:
+                bad = p
+            continue
+        l0, l1, l2 = _lam(bary, c, x[p, 0], x[p, 1])
+        if min(l0, min(l1, l2)) < -tol and bad < 0:
+            bad = p
+        k = 0
+        if l1 > l0:
+            k = 1
+        if l2 > max(l0, l1):
+            k = 2
+        counts[c, k] += 1
+    return bad, counts
+
+
+@njit(cache=True)
 def interpolate(f, x, cell, cells, bary, out):
     """out[p] = P1 interpolation of the nodal field f (nl, 2) at particle p."""
     for p in range(len(cell)):

@@ -71,7 +71,8 @@ class Stopper:
 def test_hook():
     """PFEM2MPI_TEST_HOOK=name:step[:rank] provokes faults in the tests: kill_in_checkpoint
     (SIGKILL in the middle of the checkpoint written at that step), signal (SIGTERM to itself
-    after that step), raise (an exception on that rank after that step)."""
+    after that step), raise (an exception on that rank after that step), nan (a NaN velocity on
+    that rank after that step)."""
     spec = os.environ.get("PFEM2MPI_TEST_HOOK", "")
     if not spec:
         return None
@@ -94,6 +95,11 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     if restart is not None:
         on_root(comm, checkpoint.check_mesh, ck_path, ck_attrs, mesh)
         s, hist = checkpoint.read(comm, ck_path, mesh, solver, ck_attrs)
+        if float(ck_attrs["dt"]) != solver.dt:
+            # V^{n-1}, a^{n-1} belong to the old step: the first new step goes without them
+            s.V_prev = s.A_prev = None
+            say(f"pfem2mpi: time.dt changes from {float(ck_attrs['dt']):g} to {solver.dt:g} at "
+                f"the restart")
         checkpoint.restore_counters(comm, ck_path, solver)
         say(f"pfem2mpi: restart from {ck_path} (step {s.step}, t = {s.t:.6g}, written on "
             f"{ck_attrs['ranks']} rank(s))")
@@ -117,7 +123,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     cfl_hist = list(cfl_rows[:, 3])
 
     dt, end = solver.dt, case["time"]["end"]
-    nsteps = int(round(end / dt))
+    nsteps = s.step + max(int(round((end - s.t) / dt)), 0)
     if case["time"]["max_steps"]:
         nsteps = min(nsteps, case["time"]["max_steps"])
     if max_steps is not None:
@@ -137,6 +143,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     here = restart is not None and checkpoint.belongs_to(ck_path, out_dir)
     stopped, ck_last, ck_seconds = None, (s.step if here else -1), 0.0
     first_step = s.step
+    # a copy of the state before each step, to checkpoint the last good one after a blow-up
+    keep_good = bool(ck["every"] or ck["at_end"])
     loop0 = time.perf_counter()
 
     def save():
@@ -153,24 +161,32 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     try:
         while s.step < nsteps:
             t_step = time.perf_counter()
+            good = s.snapshot() if keep_good else None
             V0 = solver.step(s)
+            if hook and hook[0] == "nan" and hook[1] == s.step and comm.rank == hook[2]:
+                s.V.a[0] = np.nan
+            problem, cmax, cmean, alive = solver.health(s, case["time"]["max_cfl"])
+            if problem is not None:
+                bad_step, bad_t = s.step, s.t
+                note = ""
+                if good is not None:
+                    s.restore(good)
+                    save()
+                    note = (f"; the last good step {s.step} (t = {s.t:.6g}) is saved in "
+                            f"{checkpoint.directory(out_dir)}")
+                hint = (" (the run blew up: try a smaller time.dt)"
+                        if ("finite" in problem or "CFL" in problem) else "")
+                raise RunError(f"stopped at step {bad_step}, t = {bad_t:.6g}: {problem}{hint}{note}")
             with solver.timer("forces"):
                 for b, body in bodies.items():
                     fx, fy = body.force(s.V.a, V0, s.p.a[:, 0], rho, mu, dt)
                     history[b].append((s.t, fx / qref, fy / qref))
                     if comm.rank == 0:
                         logs[f"forces_{b}"].add(s.step, s.t, fx, fy, fx / qref, fy / qref)
-            cmax, cmean = solver.cfl(s.V)
             cfl_max = max(cfl_max, cmax)
             cfl_hist.append(cmean)
-            solver.check_finite(s)
-            alive, expected = solver.balance(s)
             if comm.rank == 0:
                 logs["steps"].add(s.step, s.t, cmax, cmean, alive)
-            if alive != expected:
-                raise RunError(f"particle balance broken at step {s.step}: {alive} alive, but "
-                               f"seeded {s.seeded} - outflow {s.outflow} - deleted {s.deleted} = "
-                               f"{expected}")
             if s.step % case["output"]["progress_every"] == 0 or s.step == nsteps:
                 el = time.perf_counter() - loop0
                 forces = "  ".join(f"{b}: cd {h[-1][1]:+.4f} cl {h[-1][2]:+.4f}"

@@ -138,6 +138,21 @@ class State:
     outflow: int = 0
     deleted: int = 0
 
+    def snapshot(self):
+        """Copies of everything a step changes (to go back to the last good step)."""
+        return dict(V=self.V.a.copy(), p=self.p.a.copy(),
+                    V_prev=None if self.V_prev is None else self.V_prev.copy(),
+                    A_prev=None if self.A_prev is None else self.A_prev.copy(),
+                    parts={k: getattr(self.parts, k).copy() for k in P.FIELDS},
+                    scalars=(self.t, self.step, self.seeded, self.outflow, self.deleted))
+
+    def restore(self, snap):
+        self.V.a[:] = snap["V"]
+        self.p.a[:] = snap["p"]
+        self.V_prev, self.A_prev = snap["V_prev"], snap["A_prev"]
+        self.parts = P.Particles(len(snap["parts"]["pid"]), **snap["parts"])
+        self.t, self.step, self.seeded, self.outflow, self.deleted = snap["scalars"]
+
 
 @dataclass
 class Counters:
@@ -353,21 +368,64 @@ class Solver:
         return V0
 
     # ------------------------------------------------------------------ diagnostics
-    def cfl(self, V):
-        """(max, mean) over the cells of |V| dt / h, |V| the mean of the vertex speeds."""
+    def cell_cfl(self, V):
+        """|V| dt / h of the owned cells, |V| the mean of the vertex speeds."""
         m = self.mesh
         sp = np.linalg.norm(V.a[m.cells[:m.n_own_cells]], axis=2).mean(axis=1)
-        c = sp * self.dt / m.h[:m.n_own_cells]
+        return sp * self.dt / m.h[:m.n_own_cells]
+
+    def cfl(self, V):
+        """(max, mean) over the cells of the CFL number."""
+        c = self.cell_cfl(V)
         mx = self.comm.allreduce(float(c.max()) if len(c) else 0.0, op=MPI.MAX)
         tot = self.comm.allreduce(float(c.sum()), op=MPI.SUM)
-        return mx, tot / m.n_cells
+        return mx, tot / self.mesh.n_cells
 
     def balance(self, s):
         alive = self.comm.allreduce(len(s.parts), op=MPI.SUM)
         return alive, s.seeded - s.outflow - s.deleted
 
-    def check_finite(self, s):
-        ok = bool(np.isfinite(s.V.own).all() and np.isfinite(s.p.own).all())
-        if not self.comm.allreduce(ok, op=MPI.LAND):
-            raise RunError(f"the solution is no longer finite at step {s.step}, t = {s.t:.6g}: "
-                           "the run blew up (try a smaller time.dt)")
+    def health(self, s, max_cfl):
+        """The per-step invariants (collective): (problem, cfl_max, cfl_mean, alive), problem None
+        or a message saying what is wrong and where.  Checked, in this order: finite velocity and
+        pressure, max CFL <= max_cfl, every particle inside an owned cell, at least
+        min_per_subelement particles in every sub-element after reseeding, the particle balance."""
+        m, comm = self.mesh, self.comm
+        msg = None
+        bad = ~(np.isfinite(s.V.own).all(axis=1) & np.isfinite(s.p.own[:, 0]))
+        c = self.cell_cfl(s.V)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            x, y = m.points[i]
+            msg = (f"velocity or pressure is not finite (NaN/Inf) at mesh node {int(m.node_mid[i])} "
+                   f"at ({x:.4g}, {y:.4g}) and {int(bad.sum())} other owned node(s) of rank {comm.rank}")
+        elif len(c) and c.max() > max_cfl:
+            j = int(np.argmax(c))
+            x, y = m.points[m.cells[j]].mean(axis=0)
+            msg = (f"max CFL {c[j]:.3g} exceeds time.max_cfl = {max_cfl:g} in mesh cell "
+                   f"{int(m.cell_gid[j])} at ({x:.4g}, {y:.4g})")
+        else:
+            pt = s.parts
+            first, counts = P.audit(pt.x, pt.cell, m.bary, m.n_own_cells, 1e-9)
+            pmin = self.pc["min_per_subelement"]
+            if first >= 0:
+                x, y = pt.x[first]
+                where = (f"outside its cell {int(m.cell_gid[pt.cell[first]])}"
+                         if 0 <= pt.cell[first] < m.n_own_cells else "in a cell this rank does not own")
+                msg = f"particle {int(pt.pid[first])} at ({x:.6g}, {y:.6g}) is {where} (rank {comm.rank})"
+            elif len(counts) and counts.min() < pmin:
+                j, k = np.unravel_index(int(np.argmin(counts)), counts.shape)
+                x, y = m.points[m.cells[j]].mean(axis=0)
+                msg = (f"sub-element {k} of mesh cell {int(m.cell_gid[j])} near ({x:.4g}, {y:.4g}) holds "
+                       f"{int(counts[j, k])} particle(s) after reseeding "
+                       f"(particles.min_per_subelement = {pmin})")
+        msgs = comm.allgather(msg)
+        problem = next((q for q in msgs if q is not None), None)
+        finite = np.isfinite(c)
+        cmax = comm.allreduce(float(c[finite].max()) if finite.any() else 0.0, op=MPI.MAX)
+        cmean = comm.allreduce(float(c[finite].sum()), op=MPI.SUM) / m.n_cells
+        alive, expected = self.balance(s)
+        if problem is None and alive != expected:
+            problem = (f"the particle balance is broken: {alive} alive, but seeded {s.seeded} - "
+                       f"outflow {s.outflow} - deleted {s.deleted} = {expected}")
+        return problem, cmax, cmean, alive

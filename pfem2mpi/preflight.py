@@ -1,0 +1,93 @@
+"""`python -m pfem2mpi check CASE.toml`: validate a case and its mesh and say what a run would
+do (mesh, boundary map, dt and an estimated CFL, particles, partition), without running it.
+
+Everything happens on rank 0; the verdict is broadcast, so under mpirun all ranks stop together.
+"""
+import numpy as np
+
+from .boundary import check_names
+from .config import evaluate
+from .mesh import metis_partition, mesh_source, neighbours, read_gmsh
+
+
+def describe(case, ranks):
+    """Rank 0: the report (text); raises RunError / CaseError on a problem."""
+    path = mesh_source(case)
+    gm = read_gmsh(path, case["mesh"]["size_factor"])
+    check_names(gm.names, case, path)
+    nbr, _ = neighbours(gm.cells, len(gm.points))
+    N, Nc = len(gm.points), len(gm.cells)
+    p = gm.points[gm.cells]
+    area = 0.5 * np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+                        - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
+    h = np.sqrt(2.0 * area)
+    out = [f"case {case['name']}: ok",
+           f"mesh {path}: {N} nodes, {Nc} triangles, cell size h = sqrt(2 area) "
+           f"min {h.min():.4g} mean {h.mean():.4g} max {h.max():.4g}; "
+           f"bounding box {gm.points.min(0).round(6).tolist()} - {gm.points.max(0).round(6).tolist()}"]
+
+    out.append("boundaries:")
+    x, y = gm.points.T
+    t_samples = np.linspace(0.0, case["time"]["end"], 21)
+    u_bnd = 0.0
+    for b, name in enumerate(gm.names):
+        edges = gm.bedges[gm.btag == b]
+        nodes = np.unique(edges)
+        bc = case["boundary"][name]
+        if "velocity" in bc:
+            ex, ey = bc["velocity"]
+            sp = max(float(np.hypot(evaluate(ex, x[nodes], y[nodes], t),
+                                    evaluate(ey, x[nodes], y[nodes], t)).max()) for t in t_samples)
+            u_bnd = max(u_bnd, sp)
+            what = f"velocity {bc['velocity']} (max speed {sp:.4g} over t in [0, end])  particles held inside"
+        else:
+            what = f"pressure {bc['pressure']!r}  open: particles leave here"
+        out.append(f"  {name:14s} {len(edges):6d} edges {len(nodes):6d} nodes  {what}")
+    if not any("pressure" in case["boundary"][n] for n in gm.names):
+        out.append("  (no pressure boundary: the pressure is fixed to 0 at one node)")
+
+    f = case["fluid"]
+    nu = f["viscosity"] / f["density"]
+    ex, ey = case["initial"]["velocity"]
+    u0 = float(np.hypot(evaluate(ex, x, y, 0.0), evaluate(ey, x, y, 0.0)).max())
+    fc = case["forces"]
+    U = max(u0, u_bnd, fc["reference_velocity"] if fc["boundaries"] else 0.0)
+    t = case["time"]
+    dt = t["dt"]
+    steps = int(round(t["end"] / dt))
+    if t["max_steps"]:
+        steps = min(steps, t["max_steps"])
+    out.append(f"fluid: density {f['density']:g}, viscosity {f['viscosity']:g} (nu = {nu:.4g})"
+               + (f", Re = U_ref L_ref / nu = {fc['reference_velocity'] * fc['reference_length'] / nu:.4g}"
+                  if fc["boundaries"] else ""))
+    out.append(f"time: dt {dt:g}, end {t['end']:g}: {steps} steps")
+    cfl_small, cfl_mean = U * dt / h.min(), U * dt / h.mean()
+    out.append(f"estimated CFL with U = {U:.4g} (the largest initial, boundary or reference speed): "
+               f"{cfl_small:.3g} in the smallest cell, {cfl_mean:.3g} in a mean cell "
+               f"(the run stops above time.max_cfl = {t['max_cfl']:g}; wakes reach about 1.5 U)")
+    if cfl_small > t["max_cfl"]:
+        out.append("  warning: the estimate already exceeds time.max_cfl")
+    visc = nu * dt / h.min() ** 2
+    out.append(f"viscous number nu dt / h_min^2 = {visc:.3g}")
+
+    pc = case["particles"]
+    out.append(f"particles: {3 * Nc * pc['initial_per_subelement']} at the start "
+               f"({pc['initial_per_subelement']} per sub-element, kept within "
+               f"[{pc['min_per_subelement']}, {pc['max_per_subelement']}]); sub-steps of "
+               f"{pc['substep_courant']:g} h, at most {pc['max_substeps']} per step "
+               f"(so paths up to {pc['substep_courant'] * pc['max_substeps']:.3g} cells per step)")
+    if ranks > 1:
+        part = metis_partition(gm.cells, N, ranks)
+        cnt = np.bincount(part, minlength=ranks)
+        cut = int(((nbr >= 0) & (part[np.maximum(nbr, 0)] != part[:, None])).sum() // 2)
+        out.append(f"partition for {ranks} ranks (METIS): cells per rank {cnt.min()} - {cnt.max()} "
+                   f"(imbalance {cnt.max() / cnt.mean():.3f}), {cut} cut edges")
+    else:
+        out.append("partition: 1 rank (give --ranks N to see a METIS partition)")
+    ck, o = case["checkpoint"], case["output"]
+    out.append("output: forces of " + (", ".join(fc["boundaries"]) or "no boundary")
+               + (f"; fields every {o['every']} steps" if o["every"] else "; final fields only")
+               + ("; particles" if o["particles"] else "")
+               + (f"; checkpoints every {ck['every']} steps" if ck["every"] else "; checkpoints")
+               + f"{' and ' if ck['every'] else ' '}at the end, keeping {ck['keep']}")
+    return "\n".join(out)

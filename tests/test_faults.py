@@ -1,0 +1,216 @@
+"""Bad input and faults, on 1 and 2 ranks: a non-zero exit, one message naming the problem, and
+an end well inside BOUND seconds (no hang: the subprocess timeout turns a hang into a failure).
+
+Measured on the 2-core machine: each bad input ends in 2-6 s (Python, PETSc and numba start-up
+included); BOUND = 60 s leaves room for a slow CI machine.
+"""
+import json
+import os
+import time
+
+import numpy as np
+import pytest
+
+from conftest import mpirun
+
+BOUND = 60.0
+
+CAVITY = """
+name = "cav"
+[mesh]
+generator = "cavity"
+params = { size = 0.1, wall_size = 0.1 }
+[fluid]
+density = 1.0
+viscosity = 0.01
+[time]
+dt = 0.02
+end = 1.0
+[boundary.lid]
+velocity = [1.0, 0.0]
+[boundary.walls]
+velocity = [0.0, 0.0]
+"""
+
+SQUARE = """
+[mesh]
+file = "square.msh"
+[fluid]
+density = 1.0
+viscosity = 0.01
+[time]
+dt = 0.02
+end = 1.0
+[boundary.walls]
+velocity = [0.0, 0.0]
+"""
+
+
+def msh(centre, names=True):
+    """A unit square cut into 4 triangles around one node (gmsh 2.2 ASCII), all edges 'walls'."""
+    phys = '$PhysicalNames\n2\n1 1 "walls"\n2 2 "fluid"\n$EndPhysicalNames\n' if names else ""
+    cx, cy = centre
+    return ("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n" + phys +
+            f"$Nodes\n5\n1 0 0 0\n2 1 0 0\n3 1 1 0\n4 0 1 0\n5 {cx} {cy} 0\n$EndNodes\n"
+            "$Elements\n8\n1 1 2 1 1 1 2\n2 1 2 1 2 2 3\n3 1 2 1 3 3 4\n4 1 2 1 4 4 1\n"
+            "5 2 2 2 1 1 2 5\n6 2 2 2 1 2 3 5\n7 2 2 2 1 3 4 5\n8 2 2 2 1 4 1 5\n$EndElements\n")
+
+
+def edit(text, old, new):
+    assert old in text, old
+    return text.replace(old, new)
+
+
+# name: (case text or None, mesh file text or None, extra arguments, message)
+BAD = {
+    "missing case file": (None, None, [], "does not exist"),
+    "case file is a directory": ("<dir>", None, [], "is a directory"),
+    "unreadable case file": (b"\xff\xfe\x00binary", None, [], "cannot be read"),
+    "malformed TOML": (CAVITY + "\n[time\n", None, [], "malformed TOML"),
+    "unknown key": (edit(CAVITY, "viscosity = 0.01", "viscosity = 0.01\ncolour = 1"), None, [],
+                    "unknown key(s) ['fluid.colour']"),
+    "unknown section": (CAVITY + "\n[fluids]\nx = 1\n", None, [], "unknown section(s) ['fluids']"),
+    "wrong type": (edit(CAVITY, "dt = 0.02", 'dt = "fast"'), None, [],
+                   "time.dt = 'fast': expected float"),
+    "zero density": (edit(CAVITY, "density = 1.0", "density = 0.0"), None, [],
+                     "fluid.density = 0.0: must be positive"),
+    "negative viscosity": (edit(CAVITY, "viscosity = 0.01", "viscosity = -0.01"), None, [],
+                           "fluid.viscosity = -0.01: must be positive"),
+    "zero dt": (edit(CAVITY, "dt = 0.02", "dt = 0"), None, [], "time.dt = 0.0: must be positive"),
+    "boundary not in mesh": (CAVITY + "\n[boundary.top]\nvelocity = [0, 0]\n", None, [],
+                             "boundary ['top'] named in the case is not a physical group"),
+    "mesh boundary without condition": (
+        edit(CAVITY, "[boundary.walls]\nvelocity = [0.0, 0.0]\n", ""), None, [],
+        "mesh boundary ['walls']"),
+    "missing mesh file": (SQUARE, None, [], "square.msh does not exist"),
+    "mesh without physical names": (SQUARE, msh((0.5, 0.5), names=False), [], "physical"),
+    "inverted element": (SQUARE, msh((1.5, 0.5)), [], "inverted (folded) triangle"),
+    "degenerate element": (SQUARE, msh((0.5, 0.0)), [], "degenerate (zero-area) triangle"),
+    "expression does not parse": (edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['1 +* x', 0]"),
+                                  None, [], "boundary.lid.velocity[0] = '1 +* x': does not parse"),
+    "expression with unknown name": (
+        edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['U * y', 0]"), None, [],
+        "unknown name(s) ['U']"),
+    "particles min > max": (CAVITY + "\n[particles]\nmin_per_subelement = 3\nmax_per_subelement = 2\n",
+                            None, [], "min_per_subelement = 3"),
+    "zero particles": (CAVITY + "\n[particles]\nmin_per_subelement = 0\n", None, [],
+                       "1 <= min <= max <= 3"),
+    "output folder not writable": (CAVITY, None, ["--out", "<file>/sub"], "cannot be written"),
+    "mistyped option": (CAVITY, None, ["--stesp", "3"], "unrecognised option(s) --stesp"),
+}
+
+
+def prepare(tmp_path, what):
+    case_text, mesh_text, extra, message = BAD[what]
+    case = tmp_path / "case.toml"
+    if case_text == "<dir>":
+        case.mkdir()
+    elif isinstance(case_text, bytes):
+        case.write_bytes(case_text)
+    elif case_text is not None:
+        case.write_text(case_text)
+    if mesh_text is not None:
+        (tmp_path / "square.msh").write_text(mesh_text)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    extra = [a.replace("<file>", str(blocker)) for a in extra]
+    if "--out" not in extra:
+        extra = ["--out", str(tmp_path / "out")] + extra
+    return case, extra, message
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("what", sorted(BAD))
+def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
+    case, extra, message = prepare(tmp_path, what)
+    t0 = time.perf_counter()
+    r = mpirun(n, [str(case)] + extra + ["--steps", "2", "--quiet"], timeout=3 * BOUND)
+    elapsed = time.perf_counter() - t0
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert message in r.stderr, r.stderr[-2000:]
+    assert r.stderr.count("error:") == 1, r.stderr[-2000:]      # one message, from rank 0
+    assert elapsed < BOUND
+    assert not os.path.exists(tmp_path / "out" / "forces.png")
+
+
+@pytest.mark.parametrize("what", ["inverted element", "zero dt", "boundary not in mesh"])
+def test_check_command_reports_the_same_problems(tmp_path, what):
+    case, extra, message = prepare(tmp_path, what)
+    r = mpirun(1, ["check", str(case)], timeout=3 * BOUND)
+    assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_check_command_describes_the_run(tmp_path, n):
+    (tmp_path / "case.toml").write_text(CAVITY)
+    r = mpirun(n, ["check", str(tmp_path / "case.toml"), "--ranks", "3"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout
+    assert out.count("case cav: ok") == 1                    # rank 0 only
+    nodes, cells = (int(x) for x in
+                    __import__("re").search(r"(\d+) nodes, (\d+) triangles", out).groups())
+    assert cells > 100 and nodes > 50
+    assert "lid" in out and "walls" in out and "no pressure boundary" in out
+    assert "dt 0.02, end 1: 50 steps" in out
+    cfl = float(__import__("re").search(r"([\d.]+) in the smallest cell", out).group(1))
+    assert 0.0 < cfl < 10.0
+    assert f"particles: {3 * cells * 2} at the start" in out
+    assert "partition for 3 ranks" in out
+    assert not (tmp_path / "results").exists()               # nothing was run
+
+
+# ----------------------------------------------------------------------------- faults mid-run
+DFG = [os.path.join(os.path.dirname(__file__), "..", "cases", "dfg_2d2.toml"),
+       "--set", "mesh.params.size=0.04", "--set", "mesh.params.cylinder_size=0.01",
+       "--set", "mesh.params.wake_size=0.02", "--quiet"]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+def test_huge_dt_blows_up_cleanly_with_last_good_checkpoint(tmp_path, n):
+    out = tmp_path / "run"
+    t0 = time.perf_counter()
+    r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.3", "--steps", "20"],
+               timeout=3 * BOUND)
+    assert time.perf_counter() - t0 < BOUND
+    assert r.returncode == 2
+    assert "stopped at step 1, t = 0.3: max CFL" in r.stderr and "exceeds time.max_cfl = 40" in r.stderr
+    assert "try a smaller time.dt" in r.stderr and "last good step 0" in r.stderr
+    assert os.listdir(out / "checkpoints") == ["ckpt_00000000.h5"]
+    # and goes on from the last good step with a smaller dt
+    r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "2",
+                         "--restart", "latest"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 2 and abs(s["time"] - 0.02) < 1e-12 and s["dt"] == 0.01
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+def test_nan_stops_with_location_and_checkpoint_of_the_step_before(tmp_path, n):
+    out = tmp_path / "run"
+    r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "20"],
+               env={"PFEM2MPI_TEST_HOOK": f"nan:3:{n - 1}"}, timeout=3 * BOUND)
+    assert r.returncode == 2
+    assert "stopped at step 3, t = 0.03: velocity or pressure is not finite (NaN/Inf) at mesh node" in r.stderr
+    assert "last good step 2" in r.stderr
+    assert os.listdir(out / "checkpoints") == ["ckpt_00000002.h5"]
+    rows = np.loadtxt(out / "forces_cylinder.csv", delimiter=",", skiprows=1)
+    assert rows.shape == (2, 6) and np.isfinite(rows).all()       # flushed, the bad step not in
+    # the run goes on from there
+    r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "2",
+                         "--restart", "latest"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "summary.json").read_text())["steps"] == 4
+
+
+@pytest.mark.mpi
+def test_exception_on_one_rank_ends_the_job_with_its_traceback(tmp_path):
+    t0 = time.perf_counter()
+    r = mpirun(2, DFG + ["--out", str(tmp_path / "run"), "--set", "time.dt=0.01", "--steps", "50"],
+               env={"PFEM2MPI_TEST_HOOK": "raise:3:1"}, timeout=3 * BOUND)
+    assert time.perf_counter() - t0 < BOUND
+    assert r.returncode != 0
+    assert "Traceback (most recent call last)" in r.stderr
+    assert "RuntimeError: test hook: rank 1 raises after step 3" in r.stderr
