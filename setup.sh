@@ -25,7 +25,9 @@ if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c "import petsc4py" 2>/dev/n
   rm -rf .venv
   /usr/bin/python3 -m venv --system-site-packages .venv
 fi
-if ! .venv/bin/python -c "import pfem2mpi" 2>/dev/null; then
+# (tried from / so that the source tree in the current folder does not stand in for the install)
+VENV_PY="$PWD/.venv/bin/python"
+if ! (cd / && "$VENV_PY" -c "import pfem2mpi" 2>/dev/null); then
   .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
 fi
 

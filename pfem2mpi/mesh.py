@@ -156,7 +156,7 @@ def orient(gm, where="mesh"):
     if bad.any():
         c = int(np.flatnonzero(bad)[0])
         raise RunError(f"{where}: {bad.sum()} degenerate (zero-area) triangle(s), first is cell {c} "
-                       f"with nodes {gm.cells[c].tolist()}")
+                       f"(0-based, in file order) at {gm.points[gm.cells[c]].round(6).tolist()}")
     neg = a2 < 0
     gm.cells[neg] = gm.cells[neg][:, [0, 2, 1]]
     check_folds(gm, where)
@@ -179,7 +179,8 @@ def check_folds(gm, where="mesh"):
         i = int(np.flatnonzero(bad)[0])
         cells = sorted({int(x) for x in np.concatenate([c[bad], d[bad]])})
         raise RunError(f"{where}: {len(cells)} inverted (folded) triangle(s): cells {int(c[i])} and "
-                       f"{int(d[i])} overlap across the edge between nodes {int(a[i])} and {int(b[i])} "
+                       f"{int(d[i])} (0-based, in file order) overlap across the edge between nodes "
+                       f"{int(a[i])} and {int(b[i])} "
                        f"near {((pa[i] + pb[i]) / 2).round(6).tolist()}")
 
 
