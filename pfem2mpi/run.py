@@ -152,7 +152,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         kill = None
         if hook and hook[0] == "kill_in_checkpoint" and hook[1] == s.step and comm.rank == hook[2]:
             kill = lambda stage: os.kill(os.getpid(), signal.SIGKILL)   # noqa: E731
-        with solver.timer("output"):
+        with solver.timer("checkpoint"):
             path, ck_seconds = checkpoint.write(comm, out_dir, mesh, solver, s, case, logs,
                                                 ck["keep"], hook=kill)
         ck_last = s.step

@@ -48,7 +48,7 @@ from .parallel import RunError, ghost_vec, update_ghosts
 from .projection import NMOM, project
 
 STAGES = ["I_acceleration", "II_streamlines", "II_migration", "III_projection", "IV_viscous",
-          "V_pressure", "VI_IX_correction", "reseed", "forces", "output"]
+          "V_pressure", "VI_IX_correction", "reseed", "forces", "output", "checkpoint"]
 
 
 class Nodal:

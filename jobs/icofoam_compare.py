@@ -1,0 +1,379 @@
+"""pfem2mpi side by side with OpenFOAM's icoFoam on the same mesh, the same cores.
+
+    .venv/bin/python jobs/icofoam_compare.py cases/dfg_2d2.toml --ranks 2
+    .venv/bin/python jobs/icofoam_compare.py cases/dfg_2d2.toml --ranks 2 --pfem2 results/dfg_2d2
+
+OpenFOAM: Debian's package (`sudo apt-get install openfoam`, OpenFOAM v1912); without it the
+script says so and exits with status 0.
+
+What it does
+1. The case's gmsh mesh (the same file pfem2mpi reads) becomes a one-cell-thick OpenFOAM
+   polyMesh of prisms, written directly from the triangles (front and back patches `empty`,
+   the other patches named as the gmsh physical groups); `checkMesh` must pass.
+2. Boundary and initial conditions come from the case file: a velocity boundary is fixedValue
+   (the expression evaluated at the face centres; time-dependent ones are not supported), a
+   pressure boundary is fixedValue p (kinematic, p / rho) with zeroGradient U.
+3. icoFoam as the paper ran it: Euler in time, Gauss linear, 2 PISO correctors, tolerance 1e-6
+   (GAMG for p, symGaussSeidel for U), dt set for a max Courant number about 1 (--co; the
+   measured maximum is reported), forceCoeffs on the case's force boundaries, decomposed with
+   `simple` (equal cell counts in x slabs; Debian's build has no scotch) and run with
+   `mpirun -np N icoFoam -parallel`.
+4. pfem2mpi on the same mesh and ranks (or an existing run directory with --pfem2).
+5. Both force histories go through pfem2mpi's own statistics (forces.statistics, the same
+   window and smoothing) and are printed side by side against the case's reference values, with
+   the wall time per simulated second and the speed ratio.  Written to --out: compare.json and
+   compare.md, and the OpenFOAM case in foam/.
+"""
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+BASHRC = "/usr/share/openfoam/etc/bashrc"
+
+HEADER = """FoamFile
+{{
+    version     2.0;
+    format      ascii;
+    class       {cls};
+    object      {obj};
+}}
+"""
+
+
+def foam_available():
+    return shutil.which("icoFoam") is not None and os.path.isfile(BASHRC)
+
+
+def foam(cmd, cwd, log):
+    """Run an OpenFOAM command line in the OpenFOAM environment; returns wall seconds."""
+    t0 = time.perf_counter()
+    with open(log, "w") as f:
+        r = subprocess.run(["bash", "-c", f"source {BASHRC} >/dev/null 2>&1; {cmd}"], cwd=cwd,
+                           stdout=f, stderr=subprocess.STDOUT,
+                           env=dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1",
+                                    OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1"))
+    if r.returncode != 0:
+        sys.exit(f"`{cmd}` failed ({r.returncode}); see {log}:\n" + open(log).read()[-3000:])
+    return time.perf_counter() - t0
+
+
+def write(path, cls, obj, body):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(HEADER.format(cls=cls, obj=obj) + body)
+
+
+def vec_list(v):
+    return f"nonuniform List<vector> {len(v)}\n(\n" + "\n".join(
+        f"({a:.12g} {b:.12g} 0)" for a, b in v) + "\n)"
+
+
+def scalar_list(v):
+    return f"nonuniform List<scalar> {len(v)}\n(\n" + "\n".join(f"{a:.12g}" for a in v) + "\n)"
+
+
+# ----------------------------------------------------------------------------- the mesh
+def polymesh(gm, dz, out):
+    """A one-cell-thick prism mesh from the (counter-clockwise) triangles of gm.
+
+    Points: the nodes at z = 0, then at z = dz.  Faces: the interior edges (upper-triangular
+    order: by owner, then neighbour), then every boundary group's edges, then the front and
+    back triangles.  Face normals point from owner to neighbour, or out of the domain."""
+    from pfem2mpi.mesh import EDGE, neighbours
+    N, Nc = len(gm.points), len(gm.cells)
+    nbr, ekey = neighbours(gm.cells, N)
+    c, k = np.nonzero(nbr >= 0)
+    d = nbr[c, k]
+    keep = c < d                              # each interior edge once, owned by the lower cell
+    c, k, d = c[keep], k[keep], d[keep]
+    order = np.lexsort((d, c))
+    c, k, d = c[order], k[order], d[order]
+    a, b = gm.cells[c, (k + 1) % 3], gm.cells[c, (k + 2) % 3]    # a -> b counter-clockwise in c
+    faces = [np.stack([a, b, b + N, a + N], axis=1)]
+    owner, neigh = [c], d
+    patches = []
+    start = len(c)
+    # boundary edges: find the cell and local edge of each
+    n = N
+    bkeys = {}
+    cb, kb = np.nonzero(nbr < 0)
+    for ci, ki in zip(cb, kb):
+        bkeys[int(ekey[ci, ki])] = (ci, ki)
+    for t, name in enumerate(gm.names):
+        e = np.sort(gm.bedges[gm.btag == t], axis=1)
+        ck = np.array([bkeys[int(x[0] * n + x[1])] for x in e])
+        ci, ki = ck[:, 0], ck[:, 1]
+        a, b = gm.cells[ci, (ki + 1) % 3], gm.cells[ci, (ki + 2) % 3]
+        faces.append(np.stack([a, b, b + N, a + N], axis=1))
+        owner.append(ci)
+        patches.append((name, start, len(ci), a, b))
+        start += len(ci)
+    tri_back = gm.cells[:, [0, 2, 1]]
+    tri_front = gm.cells + N
+    owner += [np.arange(Nc), np.arange(Nc)]
+    patches.append(("frontAndBack", start, 2 * Nc, None, None))
+
+    pts = np.vstack([np.c_[gm.points, np.zeros(N)], np.c_[gm.points, np.full(N, dz)]])
+    pm = os.path.join(out, "constant", "polyMesh")
+    write(os.path.join(pm, "points"), "vectorField", "points",
+          f"{len(pts)}\n(\n" + "\n".join(f"({x:.15g} {y:.15g} {z:.15g})" for x, y, z in pts) + "\n)\n")
+    lines = [f"4({' '.join(map(str, f))})" for blk in faces for f in blk]
+    lines += [f"3({' '.join(map(str, f))})" for f in np.vstack([tri_back, tri_front])]
+    write(os.path.join(pm, "faces"), "faceList", "faces", f"{len(lines)}\n(\n" + "\n".join(lines) + "\n)\n")
+    own = np.concatenate(owner)
+    write(os.path.join(pm, "owner"), "labelList", "owner",
+          f"{len(own)}\n(\n" + "\n".join(map(str, own)) + "\n)\n")
+    write(os.path.join(pm, "neighbour"), "labelList", "neighbour",
+          f"{len(neigh)}\n(\n" + "\n".join(map(str, neigh)) + "\n)\n")
+    return patches
+
+
+def boundary_file(out, patches, kinds):
+    body = f"{len(patches)}\n(\n"
+    for name, start, nf, _, _ in patches:
+        typ = "empty" if name == "frontAndBack" else kinds[name]
+        body += f"    {name}\n    {{\n        type {typ};\n        nFaces {nf};\n        startFace {start};\n    }}\n"
+    write(os.path.join(out, "constant", "polyMesh", "boundary"), "polyBoundaryMesh", "boundary",
+          body + ")\n")
+
+
+# ----------------------------------------------------------------------------- the case
+def foam_case(case, gm, out, dt, end, ranks):
+    from pfem2mpi.config import evaluate
+    dz = 0.1 * float(np.ptp(gm.points[:, 1]))
+    patches = polymesh(gm, dz, out)
+    rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
+    kinds, U_bc, p_bc = {}, [], []
+    for name, _, nf, a, b in patches:
+        if name == "frontAndBack":
+            U_bc.append(f"    {name} {{ type empty; }}")
+            p_bc.append(f"    {name} {{ type empty; }}")
+            continue
+        bc = case["boundary"][name]
+        mid = 0.5 * (gm.points[a] + gm.points[b])
+        if "velocity" in bc:
+            ex, ey = bc["velocity"]
+            for e in (ex, ey):
+                if isinstance(e, str) and re.search(r"\bt\b", e):
+                    sys.exit(f"boundary {name}: a time-dependent velocity is not supported here")
+            v = np.stack([evaluate(ex, mid[:, 0], mid[:, 1], 0.0),
+                          evaluate(ey, mid[:, 0], mid[:, 1], 0.0)], axis=1)
+            wall = not v.any()
+            kinds[name] = "wall" if wall else "patch"
+            val = "uniform (0 0 0)" if wall else vec_list(v)
+            U_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value {val};\n    }}")
+            p_bc.append(f"    {name} {{ type zeroGradient; }}")
+        else:
+            kinds[name] = "patch"
+            pv = evaluate(bc["pressure"], mid[:, 0], mid[:, 1], 0.0) / rho
+            U_bc.append(f"    {name} {{ type zeroGradient; }}")
+            p_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value "
+                        f"{scalar_list(pv)};\n    }}")
+    boundary_file(out, patches, kinds)
+    cc = gm.points[gm.cells].mean(axis=1)
+    ex, ey = case["initial"]["velocity"]
+    U0 = np.stack([evaluate(ex, cc[:, 0], cc[:, 1], 0.0), evaluate(ey, cc[:, 0], cc[:, 1], 0.0)], 1)
+    internal = "uniform (0 0 0)" if not U0.any() else vec_list(U0)
+    write(os.path.join(out, "0", "U"), "volVectorField", "U",
+          f"dimensions [0 1 -1 0 0 0 0];\ninternalField {internal};\nboundaryField\n{{\n"
+          + "\n".join(U_bc) + "\n}\n")
+    write(os.path.join(out, "0", "p"), "volScalarField", "p",
+          "dimensions [0 2 -2 0 0 0 0];\ninternalField uniform 0;\nboundaryField\n{\n"
+          + "\n".join(p_bc) + "\n}\n")
+    write(os.path.join(out, "constant", "transportProperties"), "dictionary", "transportProperties",
+          f"nu {mu / rho:.12g};\n")
+    fc = case["forces"]
+    lref, uref = fc["reference_length"], fc["reference_velocity"]
+    funcs = ""
+    for b in fc["boundaries"]:
+        funcs += f"""    coeffs_{b}
+    {{
+        type forceCoeffs; libs ("libforces.so"); writeControl timeStep; writeInterval 1;
+        patches ({b}); rho rhoInf; rhoInf {rho}; liftDir (0 1 0); dragDir (1 0 0);
+        CofR (0 0 0); pitchAxis (0 0 1); magUInf {uref}; lRef {lref}; Aref {lref * dz!r};
+    }}
+"""
+    write(os.path.join(out, "system", "controlDict"), "dictionary", "controlDict", f"""
+application icoFoam;
+startFrom startTime; startTime 0; stopAt endTime; endTime {end!r};
+deltaT {dt!r};
+writeControl runTime; writeInterval {end!r}; purgeWrite 1;
+writeFormat binary; writePrecision 8; timeFormat general; timePrecision 8;
+runTimeModifiable false;
+functions
+{{
+{funcs}}}
+""")
+    write(os.path.join(out, "system", "fvSchemes"), "dictionary", "fvSchemes", """
+ddtSchemes { default Euler; }
+gradSchemes { default Gauss linear; }
+divSchemes { default none; div(phi,U) Gauss linear; }
+laplacianSchemes { default Gauss linear corrected; }
+interpolationSchemes { default linear; }
+snGradSchemes { default corrected; }
+""")
+    write(os.path.join(out, "system", "fvSolution"), "dictionary", "fvSolution", """
+solvers
+{
+    p { solver GAMG; smoother GaussSeidel; tolerance 1e-06; relTol 0.05; }
+    pFinal { $p; relTol 0; }
+    U { solver smoothSolver; smoother symGaussSeidel; tolerance 1e-06; relTol 0; }
+}
+PISO { nCorrectors 2; nNonOrthogonalCorrectors 0; pRefCell 0; pRefValue 0; }
+""")
+    write(os.path.join(out, "system", "decomposeParDict"), "dictionary", "decomposeParDict",
+          f"numberOfSubdomains {ranks};\nmethod simple;\n"
+          f"simpleCoeffs {{ n ({ranks} 1 1); delta 0.001; }}\n")
+
+
+def read_coefficients(out, boundary):
+    """(t, cd, cl) from forceCoeffs' coefficient.dat (all time directories, in order)."""
+    base = os.path.join(out, "postProcessing", f"coeffs_{boundary}")
+    rows = []
+    for tdir in sorted(os.listdir(base), key=float):
+        for name in ("coefficient.dat", "forceCoeffs.dat"):
+            p = os.path.join(base, tdir, name)
+            if os.path.exists(p):
+                header = None
+                with open(p) as f:
+                    for line in f:
+                        if line.startswith("#"):
+                            header = line[1:].split()
+                            continue
+                        rows.append(dict(zip(header, map(float, line.split()))))
+    t = np.array([r["Time"] for r in rows])
+    return t, np.array([r["Cd"] for r in rows]), np.array([r["Cl"] for r in rows])
+
+
+def courant(log):
+    mx = [float(m.group(2)) for m in re.finditer(r"Courant Number mean: (\S+) max: (\S+)", open(log).read())]
+    return max(mx) if mx else float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("case")
+    ap.add_argument("--ranks", type=int, default=2)
+    ap.add_argument("--end", type=float, default=None, help="simulated time (default: the case's)")
+    ap.add_argument("--co", type=float, default=1.0, help="target max Courant number of icoFoam")
+    ap.add_argument("--dt", type=float, default=None, help="icoFoam's dt (default: from --co)")
+    ap.add_argument("--pfem2", default=None, help="an existing pfem2mpi run directory to compare")
+    ap.add_argument("--set", action="append", default=[], help="case overrides (both codes)")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    if not foam_available():
+        print("icoFoam not found: install OpenFOAM with `sudo apt-get install openfoam` "
+              "(Debian's OpenFOAM v1912). Skipping the comparison.")
+        return 0
+
+    from pfem2mpi.config import load_case
+    from pfem2mpi.forces import statistics
+    from pfem2mpi.mesh import mesh_source, read_gmsh
+    case = load_case(a.case, a.set)
+    name = case["name"]
+    out = a.out or os.path.join(ROOT, "results", f"icofoam_{name}")
+    os.makedirs(out, exist_ok=True)
+    end = a.end or case["time"]["end"]
+    gm = read_gmsh(mesh_source(case), case["mesh"]["size_factor"])
+    p = gm.points[gm.cells]
+    h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+                       - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
+    fc = case["forces"]
+    # the largest speed in the flow: about 1.5 times the largest boundary speed (DFG: 2.2 / 1.5)
+    from pfem2mpi.config import evaluate
+    ub = max(float(np.abs(evaluate(e, gm.points[:, 0], gm.points[:, 1], 0.0)).max())
+             for bc in case["boundary"].values() if "velocity" in bc for e in bc["velocity"])
+    dt = a.dt or a.co * 0.5 * float(h.min()) / (1.5 * max(ub, fc["reference_velocity"]))
+    dt = float(f"{dt:.2g}")
+    fdir = os.path.join(out, "foam")
+    shutil.rmtree(fdir, ignore_errors=True)
+    foam_case(case, gm, fdir, dt, end, a.ranks)
+    foam("checkMesh", fdir, os.path.join(out, "checkMesh.log"))
+    if a.ranks > 1:
+        foam("decomposePar -force", fdir, os.path.join(out, "decomposePar.log"))
+        cmd = f"mpirun -np {a.ranks} icoFoam -parallel"
+    else:
+        cmd = "icoFoam"
+    print(f"icoFoam: {len(gm.cells)} prisms, dt {dt:g}, t = 0 .. {end:g}, {a.ranks} rank(s)", flush=True)
+    log = os.path.join(out, "icoFoam.log")
+    foam_wall = foam(cmd, fdir, log)
+    co_max = courant(log)
+
+    if a.pfem2:
+        pdir = a.pfem2
+    else:
+        pdir = os.path.join(out, "pfem2mpi")
+        sets = sum((["--set", s] for s in a.set), []) + ["--set", f"time.end={end!r}"]
+        print(f"pfem2mpi: {a.ranks} rank(s), dt {case['time']['dt']:g}", flush=True)
+        subprocess.run(["mpirun", "-n", str(a.ranks), sys.executable, "-m", "pfem2mpi", a.case,
+                        "--out", pdir, "--quiet"] + sets, cwd=ROOT, check=True,
+                       env=dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1"))
+    with open(os.path.join(pdir, "summary.json")) as f:
+        ps = json.load(f)
+
+    result = {"case": name, "ranks": a.ranks, "cells": len(gm.cells), "end": end,
+              "date": time.strftime("%Y-%m-%d"), "reference": case.get("reference", {}),
+              "icoFoam": {"dt": dt, "max_courant": co_max, "wall_time": foam_wall,
+                          "seconds_per_simulated_second": foam_wall / end},
+              "pfem2mpi": {"dt": ps["dt"], "max_cfl": ps["cfl_max"], "wall_time": ps["wall_time"],
+                           "loop_time": ps["loop_time"],
+                           "seconds_per_simulated_second": ps["wall_time"] / ps["time"]}}
+    for b in fc["boundaries"]:
+        t, cd, cl = read_coefficients(fdir, b)
+        st = statistics(list(t), list(cd), list(cl), fc["average_from"], fc["reference_velocity"],
+                        fc["reference_length"], fc["smooth_time"] or None)
+        result["icoFoam"][b] = st
+        result["pfem2mpi"][b] = ps["forces"][b]
+    result["speed_ratio"] = (result["icoFoam"]["seconds_per_simulated_second"]
+                             / result["pfem2mpi"]["seconds_per_simulated_second"])
+    with open(os.path.join(out, "compare.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    md = table(result, fc["boundaries"])
+    with open(os.path.join(out, "compare.md"), "w") as f:
+        f.write(md + "\n")
+    print(md)
+    return 0
+
+
+def table(r, bodies):
+    ref = r["reference"]
+    P, F = r["pfem2mpi"], r["icoFoam"]
+
+    def cell(v, k):
+        if v is None:
+            return "-"
+        x = ref.get(k)
+        if isinstance(x, list):
+            c = 0.5 * (x[0] + x[1])
+            return f"{v:.4f} ({100 * (v - c) / c:+.1f}%)"
+        if isinstance(x, (int, float)):
+            return f"{v:.4f} ({100 * (v - x) / x:+.1f}%)"
+        return f"{v:.4f}"
+
+    lines = [f"{r['case']}: {r['cells']} triangles / prisms, {r['ranks']} rank(s), t = 0 .. {r['end']:g}, "
+             f"{r['date']}", "",
+             "| | reference | pfem2mpi | icoFoam |", "|---|---|---|---|",
+             f"| dt | | {P['dt']:g} | {F['dt']:g} |",
+             f"| max CFL / Courant | | {P['max_cfl']:.2f} | {F['max_courant']:.2f} |",
+             f"| wall time per simulated second (s) | | {P['seconds_per_simulated_second']:.1f} | "
+             f"{F['seconds_per_simulated_second']:.1f} |"]
+    for b in bodies:
+        for k in ("cd_mean", "cd_max", "cd_amplitude", "cl_max", "cl_amplitude", "strouhal"):
+            refv = ref.get(k, "")
+            lines.append(f"| {b}: {k} | {refv} | {cell(P[b].get(k), k)} | {cell(F[b].get(k), k)} |")
+    lines += ["", f"speed ratio (icoFoam time / pfem2mpi time per simulated second): "
+                  f"{r['speed_ratio']:.2f}"]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

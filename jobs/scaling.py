@@ -1,0 +1,175 @@
+"""Strong and weak scaling of pfem2mpi, stage by stage (the paper's Figure 18).
+
+    # strong: the same mesh on 1 and 2 ranks (more ranks: add --oversubscribe, correctness only)
+    .venv/bin/python jobs/scaling.py strong cases/dfg_2d2.toml --ranks 1 2 --steps 200
+
+    # weak: the cells grow with the ranks; every size parameter is divided by sqrt(ranks)
+    .venv/bin/python jobs/scaling.py weak cases/dfg_2d2.toml --ranks 1 2 --steps 200 \
+        --scale mesh.params.size --scale mesh.params.cylinder_size --scale mesh.params.wake_size
+
+    # on a cluster, inside one allocation (see jobs/slurm.sh for single runs)
+    .venv/bin/python jobs/scaling.py strong CASE --ranks 1 2 4 8 16 --launcher "srun -n {n}"
+
+Each run is `python -m pfem2mpi CASE --steps N` with output and checkpoints off; its
+summary.json gives the seconds per step of every stage (maximum over ranks).  Written to --out
+(default results/scaling_<mode>_<case>): runs.csv (one row per rank count: cells, particles,
+s/step, per-stage s/step, speed-up and efficiency), machine.json (CPU, cores, date, versions) and
+scaling.png (speed-up and parallel efficiency per stage against ranks).
+
+Strong: speed-up S = t_1 / t_n, efficiency S / n.  Weak: efficiency t_1 / t_n (the work per rank
+is roughly constant; the table gives the cells per rank so that this can be checked).
+"""
+import argparse
+import csv
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STAGES = ["I_acceleration", "II_streamlines", "II_migration", "III_projection", "IV_viscous",
+          "V_pressure", "VI_IX_correction", "reseed", "forces"]
+
+
+def machine():
+    info = {"date": time.strftime("%Y-%m-%d %H:%M"), "host": platform.node(),
+            "python": sys.version.split()[0], "cores": os.cpu_count()}
+    try:
+        with open("/proc/cpuinfo") as f:
+            info["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        info["cpu"] = platform.processor()
+    try:
+        import petsc4py
+        info["petsc4py"] = petsc4py.__version__
+    except ImportError:
+        pass
+    return info
+
+
+def scaled_value(case_path, overrides, key, factor):
+    """The value of a (possibly nested) case key (after the overrides) times factor, as a --set
+    argument."""
+    sys.path.insert(0, ROOT)
+    from pfem2mpi.config import load_case
+    case = load_case(case_path, overrides)
+    node = case
+    for k in key.split("."):
+        node = node[k]
+    return f"{key}={node * factor!r}"
+
+
+def run_one(args, n, out):
+    launcher = shlex.split(args.launcher.format(n=n))
+    if args.oversubscribe and "mpirun" in launcher[0]:
+        launcher.insert(1, "--oversubscribe")
+    sets = ["--set", "output.every=0", "--set", "output.plot=false", "--set", "checkpoint.at_end=false",
+            "--set", "checkpoint.every=0", "--set", "output.progress_every=100000"]
+    for s in args.set:
+        sets += ["--set", s]
+    if args.mode == "weak":
+        for key in args.scale:
+            sets += ["--set", scaled_value(args.case, args.set, key, n ** -0.5)]
+    cmd = launcher + [sys.executable, "-m", "pfem2mpi", args.case, "--out", out,
+                      "--steps", str(args.steps), "--quiet"] + sets + args.petsc
+    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    print(" ".join(shlex.quote(c) for c in cmd), flush=True)
+    r = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"run on {n} ranks failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    with open(os.path.join(out, "summary.json")) as f:
+        return json.load(f)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("mode", choices=["strong", "weak"])
+    ap.add_argument("case")
+    ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--repeat", type=int, default=1, help="runs per rank count; the fastest counts")
+    ap.add_argument("--scale", action="append", default=[],
+                    help="weak scaling: a size key divided by sqrt(ranks) (repeatable)")
+    ap.add_argument("--set", action="append", default=[], help="passed to every run")
+    ap.add_argument("--launcher", default="mpirun -n {n}")
+    ap.add_argument("--oversubscribe", action="store_true")
+    ap.add_argument("--out", default=None)
+    args, args.petsc = ap.parse_known_args()
+    if args.mode == "weak" and not args.scale:
+        ap.error("weak scaling needs at least one --scale KEY (a mesh size parameter)")
+    name = os.path.splitext(os.path.basename(args.case))[0]
+    out = args.out or os.path.join(ROOT, "results", f"scaling_{args.mode}_{name}")
+    os.makedirs(out, exist_ok=True)
+
+    rows = []
+    for n in args.ranks:
+        best = None
+        for k in range(args.repeat):
+            s = run_one(args, n, os.path.join(out, f"n{n}_{k}"))
+            if best is None or s["seconds_per_step"] < best["seconds_per_step"]:
+                best = s
+        steps = best["steps"] - best.get("first_step", 0)
+        row = {"ranks": n, "cells": best["cells"], "nodes": best["nodes"],
+               "cells_per_rank": best["cells"] / n, "particles": best["particles"],
+               "s_per_step": best["seconds_per_step"],
+               "substeps_per_s_per_core": best["substeps_per_second_per_core"]}
+        for st in STAGES:
+            row[st] = best["seconds_per_stage"][st] / steps
+        rows.append(row)
+        print(f"  {n} rank(s): {row['s_per_step']:.4f} s/step, {row['cells']} cells", flush=True)
+
+    base = rows[0]
+    for row in rows:
+        n = row["ranks"] / base["ranks"]
+        for key in ["s_per_step"] + STAGES:
+            sp = base[key] / row[key] if row[key] > 0 else float("nan")
+            row[f"speedup_{key}"] = sp
+            row[f"efficiency_{key}"] = sp / n if args.mode == "strong" else sp
+    with open(os.path.join(out, "runs.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with open(os.path.join(out, "machine.json"), "w") as f:
+        json.dump(dict(machine(), mode=args.mode, case=args.case, steps=args.steps,
+                       launcher=args.launcher, oversubscribe=args.oversubscribe), f, indent=2)
+    plot(rows, args.mode, os.path.join(out, "scaling.png"), name)
+
+    print(f"\n{args.mode} scaling, {name}, {args.steps} steps (s/step per stage, max over ranks)")
+    print(f"{'stage':18s}" + "".join(f"{r['ranks']:>9d}r" for r in rows) + "   efficiency")
+    for key in ["s_per_step"] + STAGES:
+        print(f"{key:18s}" + "".join(f"{r[key]:10.4f}" for r in rows) + "   "
+              + " ".join(f"{100 * r[f'efficiency_{key}']:5.0f}%" for r in rows[1:]))
+    print(f"\n{out}/runs.csv, scaling.png")
+
+
+def plot(rows, mode, path, name):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    n = [r["ranks"] for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for key in ["s_per_step"] + STAGES:
+        lw = 2.5 if key == "s_per_step" else 1.0
+        lab = "whole step" if key == "s_per_step" else key
+        ax[0].plot(n, [r[f"speedup_{key}"] for r in rows], "o-", lw=lw, label=lab)
+        ax[1].plot(n, [100 * r[f"efficiency_{key}"] for r in rows], "o-", lw=lw, label=lab)
+    if mode == "strong":
+        ax[0].plot(n, [k / n[0] for k in n], "k--", lw=0.8, label="ideal")
+    ax[0].set_ylabel("speed-up" if mode == "strong" else "t_1 / t_n")
+    ax[1].set_ylabel("parallel efficiency (%)")
+    for a in ax:
+        a.set_xlabel("ranks")
+        a.grid(alpha=0.3)
+    ax[1].axhline(100, color="k", lw=0.8, ls="--")
+    ax[0].legend(fontsize=7)
+    fig.suptitle(f"{mode} scaling: {name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,44 @@
+"""The benchmark scripts in jobs/ still run (tiny sizes; their timings are not asserted)."""
+import csv
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+
+@pytest.mark.mpi
+def test_strong_scaling_script_writes_its_table(tmp_path):
+    out = tmp_path / "scaling"
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "scaling.py"), "strong",
+                        os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--ranks", "1", "2",
+                        "--steps", "3", "--set", "mesh.params.size=0.05", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = list(csv.DictReader(open(out / "runs.csv")))
+    assert [int(x["ranks"]) for x in rows] == [1, 2]
+    assert rows[0]["cells"] == rows[1]["cells"]
+    assert float(rows[0]["efficiency_s_per_step"]) == 1.0
+    assert 0.0 < float(rows[1]["efficiency_s_per_step"]) < 2.0
+    assert float(rows[1]["II_streamlines"]) > 0.0
+    assert (out / "scaling.png").stat().st_size > 1000
+
+
+@pytest.mark.mpi
+def test_weak_scaling_grows_the_mesh(tmp_path):
+    out = tmp_path / "weak"
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "scaling.py"), "weak",
+                        os.path.join(ROOT, "cases", "cavity_re100.toml"), "--ranks", "1", "2",
+                        "--steps", "2", "--set", "mesh.params.size=0.08",
+                        "--set", "mesh.params.wall_size=0.08",
+                        "--scale", "mesh.params.size", "--scale", "mesh.params.wall_size",
+                        "--out", str(out)], capture_output=True, text=True, timeout=600, env=env,
+                       cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = list(csv.DictReader(open(out / "runs.csv")))
+    ratio = int(rows[1]["cells"]) / int(rows[0]["cells"])
+    assert 1.5 < ratio < 2.6          # about twice the cells on twice the ranks
