@@ -269,6 +269,8 @@ def main():
     ap.add_argument("--pfem2", default=None, help="an existing pfem2mpi run directory to compare")
     ap.add_argument("--set", action="append", default=[], help="case overrides (both codes)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--reuse-foam", action="store_true",
+                    help="keep the icoFoam run already in --out (compare a new pfem2mpi run)")
     a = ap.parse_args()
     if not foam_available():
         print("icoFoam not found: install OpenFOAM with `sudo apt-get install openfoam` "
@@ -295,17 +297,24 @@ def main():
     dt = a.dt or a.co * 0.5 * float(h.min()) / (1.5 * max(ub, fc["reference_velocity"]))
     dt = float(f"{dt:.2g}")
     fdir = os.path.join(out, "foam")
-    shutil.rmtree(fdir, ignore_errors=True)
-    foam_case(case, gm, fdir, dt, end, a.ranks)
-    foam("checkMesh", fdir, os.path.join(out, "checkMesh.log"))
-    if a.ranks > 1:
-        foam("decomposePar -force", fdir, os.path.join(out, "decomposePar.log"))
-        cmd = f"mpirun -np {a.ranks} icoFoam -parallel"
-    else:
-        cmd = "icoFoam"
-    print(f"icoFoam: {len(gm.cells)} prisms, dt {dt:g}, t = 0 .. {end:g}, {a.ranks} rank(s)", flush=True)
     log = os.path.join(out, "icoFoam.log")
-    foam_wall = foam(cmd, fdir, log)
+    if a.reuse_foam:
+        with open(os.path.join(out, "compare.json")) as f:
+            old = json.load(f)["icoFoam"]
+        dt, foam_wall = old["dt"], old["wall_time"]
+        print(f"icoFoam: the run in {fdir} (dt {dt:g}, {foam_wall:.1f} s)", flush=True)
+    else:
+        shutil.rmtree(fdir, ignore_errors=True)
+        foam_case(case, gm, fdir, dt, end, a.ranks)
+        foam("checkMesh", fdir, os.path.join(out, "checkMesh.log"))
+        if a.ranks > 1:
+            foam("decomposePar -force", fdir, os.path.join(out, "decomposePar.log"))
+            cmd = f"mpirun -np {a.ranks} icoFoam -parallel"
+        else:
+            cmd = "icoFoam"
+        print(f"icoFoam: {len(gm.cells)} prisms, dt {dt:g}, t = 0 .. {end:g}, {a.ranks} rank(s)",
+              flush=True)
+        foam_wall = foam(cmd, fdir, log)
     co_max = courant(log)
 
     if a.pfem2:

@@ -1,7 +1,7 @@
 """Picture of one output of a run's field series (fields.h5), without ParaView.
 
     .venv/bin/python jobs/plot_field.py results/dfg_2d2 [--field vorticity] [--step N]
-        [--range -50 50] [--xlim 0 2.2] [--out picture.png]
+        [--range -50 50] [--xlim 0 2.2] [--ylim 0 0.41] [--out picture.png]
 
 The field is vorticity, pressure, speed (|velocity|), u or v; the step defaults to the last output.
 """
@@ -25,6 +25,7 @@ def main():
     ap.add_argument("--step", type=int, default=None)
     ap.add_argument("--range", type=float, nargs=2, default=None)
     ap.add_argument("--xlim", type=float, nargs=2, default=None)
+    ap.add_argument("--ylim", type=float, nargs=2, default=None)
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
 
@@ -43,7 +44,7 @@ def main():
 
     tri = mtri.Triangulation(pts[:, 0], pts[:, 1], cells)
     w = pts[:, 0].max() - pts[:, 0].min() if a.xlim is None else a.xlim[1] - a.xlim[0]
-    h = pts[:, 1].max() - pts[:, 1].min()
+    h = pts[:, 1].max() - pts[:, 1].min() if a.ylim is None else a.ylim[1] - a.ylim[0]
     fig, ax = plt.subplots(figsize=(10, max(1.8, 10 * h / w) + 0.6))
     lo, hi = a.range if a.range else (None, None)
     if a.range is None and a.field == "vorticity":
@@ -54,6 +55,8 @@ def main():
     ax.set_aspect("equal")
     if a.xlim:
         ax.set_xlim(*a.xlim)
+    if a.ylim:
+        ax.set_ylim(*a.ylim)
     ax.set_title(f"{os.path.basename(os.path.abspath(a.run_dir))}: {a.field} at t = {t:.3f} "
                  f"(step {step})")
     fig.colorbar(im, ax=ax, shrink=0.8, pad=0.01)

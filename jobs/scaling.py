@@ -14,7 +14,8 @@ Each run is `python -m pfem2mpi CASE --steps N` with output and checkpoints off;
 summary.json gives the seconds per step of every stage (maximum over ranks).  Written to --out
 (default results/scaling_<mode>_<case>): runs.csv (one row per rank count: cells, particles,
 s/step, per-stage s/step, speed-up and efficiency), machine.json (CPU, cores, date, versions) and
-scaling.png (speed-up and parallel efficiency per stage against ranks).
+scaling.png (speed-up and parallel efficiency per stage against ranks, and the seconds per
+step of each stage stacked: where the time goes).
 
 Strong: speed-up S = t_1 / t_n, efficiency S / n.  Weak: efficiency t_1 / t_n (the work per rank
 is roughly constant; the table gives the cells per rank so that this can be checked).
@@ -150,12 +151,14 @@ def plot(rows, mode, path, name):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     n = [r["ranks"] for r in rows]
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    color = {k: f"C{i}" for i, k in enumerate(["s_per_step"] + STAGES + ["other"])}
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     for key in ["s_per_step"] + STAGES:
         lw = 2.5 if key == "s_per_step" else 1.0
         lab = "whole step" if key == "s_per_step" else key
-        ax[0].plot(n, [r[f"speedup_{key}"] for r in rows], "o-", lw=lw, label=lab)
-        ax[1].plot(n, [100 * r[f"efficiency_{key}"] for r in rows], "o-", lw=lw, label=lab)
+        ax[0].plot(n, [r[f"speedup_{key}"] for r in rows], "o-", lw=lw, label=lab, color=color[key])
+        ax[1].plot(n, [100 * r[f"efficiency_{key}"] for r in rows], "o-", lw=lw, label=lab,
+                   color=color[key])
     if mode == "strong":
         ax[0].plot(n, [k / n[0] for k in n], "k--", lw=0.8, label="ideal")
     ax[0].set_ylabel("speed-up" if mode == "strong" else "t_1 / t_n")
@@ -165,6 +168,20 @@ def plot(rows, mode, path, name):
         a.grid(alpha=0.3)
     ax[1].axhline(100, color="k", lw=0.8, ls="--")
     ax[0].legend(fontsize=7)
+    # where the time goes (the paper's Figure 17): seconds per step of each stage, stacked
+    bottom = [0.0] * len(rows)
+    for key in STAGES + ["other"]:
+        val = [(r["s_per_step"] - sum(r[s] for s in STAGES)) if key == "other" else r[key]
+               for r in rows]
+        lab = key
+        if key == "II_streamlines":      # II_streamlines includes II_migration: show them apart
+            val = [v - r["II_migration"] for v, r in zip(val, rows)]
+            lab = "II_streamlines (compute)"
+        ax[2].bar([str(k) for k in n], val, bottom=bottom, label=lab, color=color[key])
+        bottom = [b + v for b, v in zip(bottom, val)]
+    ax[2].set_xlabel("ranks")
+    ax[2].set_ylabel("s per step")
+    ax[2].legend(fontsize=7)
     fig.suptitle(f"{mode} scaling: {name}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -23,6 +23,7 @@ def run():
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, m.cells, m.bary, out)
     P.subelement(parts.x, parts.cell, m.bary)
+    parts.keep(np.ones(len(parts), dtype=bool))      # the compaction kernel, float and int
     P.audit(parts.x, parts.cell, m.bary, m.n_own_cells, 1e-9)
     mom = np.zeros((4, NMOM))
     moments(parts.x, parts.v - out, parts.cell, m.cells, m.bary, m.points, mom)

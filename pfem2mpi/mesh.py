@@ -242,8 +242,31 @@ def boundary_map(gm, nbr, ekey):
 
 
 # ---------------------------------------------------------------------------------- partition
-def metis_partition(cells, n_nodes, nparts):
-    """Cell partition with METIS_PartMeshDual (Debian's libmetis5, 32-bit indices)."""
+def cell_work(gm, case):
+    """Expected cost of each cell in a step, for a balanced partition: a fixed part (the FEM
+    stages and the per-particle work, about the same in every cell) plus the streamline
+    sub-steps per particle, which grow as U dt / h (U: the largest initial or boundary speed).
+    The fixed part, 6, was tuned on DFG 2D-2 with 2 ranks (3 overloads the coarse side, 9 the
+    cylinder side; a heuristic, see summary.json load_balance for the outcome)."""
+    from .config import evaluate
+    p = gm.points[gm.cells]
+    h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+                       - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
+    x, y = gm.points.T
+    speeds = [0.0]
+    for e in list(case["initial"]["velocity"]) + [c for bc in case["boundary"].values()
+                                                  for c in bc.get("velocity", [])]:
+        speeds.append(float(np.abs(evaluate(e, x, y, 0.0)).max()))
+    U = max(speeds) or case["forces"]["reference_velocity"]
+    pc = case["particles"]
+    nsub = np.clip(np.ceil(U * case["time"]["dt"] / (pc["substep_courant"] * h)), 1,
+                   pc["max_substeps"])
+    return (6 + nsub).astype(np.int64)
+
+
+def metis_partition(cells, n_nodes, nparts, weights=None):
+    """Cell partition with METIS_PartMeshDual (Debian's libmetis5, 32-bit indices), balancing
+    the sum of `weights` (default: the cell count)."""
     if nparts == 1:
         return np.zeros(len(cells), dtype=np.int64)
     name = ctypes.util.find_library("metis") or "libmetis.so.5"
@@ -258,8 +281,12 @@ def metis_partition(cells, n_nodes, nparts):
     epart = np.zeros(len(cells), dtype=np.int32)
     npart = np.zeros(n_nodes, dtype=np.int32)
     objval = idx(0)
+    vwgt = None
+    if weights is not None:
+        w = np.ascontiguousarray(weights, dtype=np.int32)
+        vwgt = w.ctypes.data_as(P)
     status = lib.METIS_PartMeshDual(ctypes.byref(ne), ctypes.byref(nn), eptr.ctypes.data_as(P),
-                                    eind.ctypes.data_as(P), None, None, ctypes.byref(idx(2)),
+                                    eind.ctypes.data_as(P), vwgt, None, ctypes.byref(idx(2)),
                                     ctypes.byref(idx(nparts)), None, opts.ctypes.data_as(P),
                                     ctypes.byref(objval), epart.ctypes.data_as(P),
                                     npart.ctypes.data_as(P))
@@ -401,7 +428,7 @@ def load_mesh(comm, case, with_dmplex=True):
         path = mesh_source(case)
         gm = read_gmsh(path, case["mesh"]["size_factor"])
         check_names(gm.names, case, path)
-        part = metis_partition(gm.cells, len(gm.points), comm.size)
+        part = metis_partition(gm.cells, len(gm.points), comm.size, cell_work(gm, case))
         return gm, part, split(gm, comm.size, part)
 
     gm, part, parts = on_root(comm, build) or (None, None, None)

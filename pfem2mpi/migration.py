@@ -71,15 +71,14 @@ class Migrator:
                  for r in self.nbrs]
         MPI.Request.Waitall(reqs)
 
-        keep = np.ones(len(parts), dtype=bool)
-        keep[idx] = False
-        parts.keep(keep)
         got = np.concatenate([bufs[r] for r in self.nbrs]) if self.nbrs else np.empty(0, WIRE)
-        if len(got):
+        if len(idx) or len(got):        # one copy of the particle arrays, and only if needed
+            keep = np.ones(len(parts), dtype=bool)
+            keep[idx] = False
             status = np.where(got["status"] == UNLOCATED, UNLOCATED, ACTIVE)
-            parts.extend(Particles(len(got), x=got["x"], v=got["v"], dts=got["dts"], pid=got["pid"],
-                                   cell=self.local_cell(got["gcell"]), nsub=got["nsub"],
-                                   status=status))
+            parts.replace(keep, Particles(len(got), x=got["x"], v=got["v"], dts=got["dts"],
+                                          pid=got["pid"], cell=self.local_cell(got["gcell"]),
+                                          nsub=got["nsub"], status=status))
         self.sent_total += len(idx)
         return len(idx)
 

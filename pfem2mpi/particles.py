@@ -25,28 +25,86 @@ FIELDS = {"x": (np.float64, 2), "v": (np.float64, 2), "pid": (np.int64, 0), "cel
 
 
 class Particles:
-    """Structure of arrays: x, v (n, 2); pid, cell (local), nsub, dts, status (n,)."""
+    """Structure of arrays: x, v (n, 2); pid, cell (local), nsub, dts, status (n,).
+
+    The attributes are views of length n into buffers that may be longer, so that removing
+    particles (in place, order kept) and appending a few do not allocate and copy the whole set.
+    """
 
     def __init__(self, n=0, **arrays):
+        self._buf = {}
         for k, (dt, w) in FIELDS.items():
             shape = (n, w) if w else (n,)
-            setattr(self, k, np.ascontiguousarray(arrays[k], dtype=dt) if k in arrays
-                    else np.zeros(shape, dtype=dt))
+            # buffers own their memory (a view of the caller's array would be compacted in place)
+            self._buf[k] = (np.array(arrays[k], dtype=dt, order="C", copy=True) if k in arrays
+                            else np.zeros(shape, dtype=dt))
+        self._set_views(n)
+
+    def _set_views(self, n):
+        for k in FIELDS:
+            setattr(self, k, self._buf[k][:n])
+
+    def _sync(self):
+        """Adopt an attribute that was replaced by assignment (parts.x = ...) as its buffer."""
+        for k in FIELDS:
+            a = getattr(self, k)
+            if a.base is not self._buf[k] and a is not self._buf[k]:
+                self._buf[k] = np.ascontiguousarray(a, dtype=FIELDS[k][0])
 
     def __len__(self):
         return len(self.pid)
 
     def keep(self, mask):
-        for k in FIELDS:
-            setattr(self, k, np.ascontiguousarray(getattr(self, k)[mask]))
+        """Keep the particles where the boolean mask is True (in place, in order), or take the
+        particles at the indices `mask` in that order."""
+        self._sync()
+        mask = np.asarray(mask)
+        if mask.dtype == np.bool_:
+            n = len(self)
+            m = n
+            for k in FIELDS:
+                a = self._buf[k]
+                m = _compact(mask, a.reshape(a.shape[0], -1), n)
+            self._set_views(m)
+        else:
+            for k in FIELDS:
+                self._buf[k] = np.ascontiguousarray(getattr(self, k)[mask])
+            self._set_views(len(mask))
 
     def extend(self, other):
+        self._sync()
+        n, m = len(self), len(other)
+        if n + m > len(self._buf["pid"]):
+            cap = max(n + m, int(1.25 * (n + m)) + 64)
+            for k, (dt, w) in FIELDS.items():
+                new = np.empty((cap, w) if w else (cap,), dtype=dt)
+                new[:n] = self._buf[k][:n]
+                self._buf[k] = new
         for k in FIELDS:
-            setattr(self, k, np.concatenate([getattr(self, k), getattr(other, k)]))
+            self._buf[k][n:n + m] = getattr(other, k)
+        self._set_views(n + m)
+
+    def replace(self, mask, other):
+        """Keep the particles where mask is True and append `other`."""
+        self.keep(mask)
+        self.extend(other)
 
     def sort(self):
         """Order by cell, then id (memory locality for the kernels)."""
         self.keep(np.lexsort((self.pid, self.cell)))
+
+
+@njit(cache=True)
+def _compact(mask, a, n):
+    """Move the rows i < n of a (2D) with mask[i] to the front, in order; returns their count."""
+    m = 0
+    for i in range(n):
+        if mask[i]:
+            if m != i:
+                for j in range(a.shape[1]):
+                    a[m, j] = a[i, j]
+            m += 1
+    return m
 
 
 # ----------------------------------------------------------------------------- numba kernels
@@ -299,6 +357,7 @@ def reseed(mesh, parts, pmin, pmax, step, V):
     sub = subelement(parts.x, parts.cell, mesh.bary)
     key = parts.cell * 3 + sub
     count = np.bincount(key, minlength=3 * nco).reshape(nco, 3)
+    mask = np.ones(len(parts), dtype=bool)
     deleted = 0
     over = count > pmax
     if over.any():
@@ -309,18 +368,14 @@ def reseed(mesh, parts, pmin, pmax, step, V):
         first = np.r_[0, np.flatnonzero(np.diff(k)) + 1]
         rank_in = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
         drop = order[rank_in < (count.ravel()[k] - pmax)]
-        mask = np.ones(len(parts), dtype=bool)
         mask[drop] = False
-        parts.keep(mask)
         deleted = len(drop)
         count = np.minimum(count, pmax)
     need = np.maximum(pmin - count, 0)
-    added = 0
-    if need.any():
-        new = seed(mesh, need, step, np.minimum(count, 3 - need), V)
-        parts.extend(new)
-        added = len(new)
-    return added, deleted
+    new = seed(mesh, need, step, np.minimum(count, 3 - need), V) if need.any() else Particles()
+    if deleted or len(new):
+        parts.replace(mask, new)        # one copy of the particle arrays
+    return len(new), deleted
 
 
 def initial_particles(mesh, per_sub, V):

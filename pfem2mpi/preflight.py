@@ -7,7 +7,7 @@ import numpy as np
 
 from .boundary import check_names
 from .config import evaluate
-from .mesh import metis_partition, mesh_source, neighbours, read_gmsh
+from .mesh import cell_work, metis_partition, mesh_source, neighbours, read_gmsh
 
 
 def describe(case, ranks):
@@ -77,11 +77,14 @@ def describe(case, ranks):
                f"{pc['substep_courant']:g} h, at most {pc['max_substeps']} per step "
                f"(so paths up to {pc['substep_courant'] * pc['max_substeps']:.3g} cells per step)")
     if ranks > 1:
-        part = metis_partition(gm.cells, N, ranks)
+        work = cell_work(gm, case)
+        part = metis_partition(gm.cells, N, ranks, work)
         cnt = np.bincount(part, minlength=ranks)
+        wk = np.bincount(part, weights=work, minlength=ranks)
         cut = int(((nbr >= 0) & (part[np.maximum(nbr, 0)] != part[:, None])).sum() // 2)
-        out.append(f"partition for {ranks} ranks (METIS): cells per rank {cnt.min()} - {cnt.max()} "
-                   f"(imbalance {cnt.max() / cnt.mean():.3f}), {cut} cut edges")
+        out.append(f"partition for {ranks} ranks (METIS, cells weighted by their expected work): "
+                   f"cells per rank {cnt.min()} - {cnt.max()}, work imbalance "
+                   f"{wk.max() / wk.mean():.3f}, {cut} cut edges")
     else:
         out.append("partition: 1 rank (give --ranks N to see a METIS partition)")
     ck, o = case["checkpoint"], case["output"]

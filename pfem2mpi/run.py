@@ -242,6 +242,13 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         "empty_node_backtracks_failed": comm.allreduce(c.backtrack_failed, op=MPI.SUM),
         "migration": {"sent": comm.allreduce(solver.migrator.sent_total, op=MPI.SUM),
                       "rounds": solver.migrator.rounds_total},
+        "load_balance": {   # per rank: owned cells, particles, sub-steps, streamline compute time
+            "cells": comm.allgather(mesh.n_own_cells),
+            "particles": comm.allgather(len(s.parts)),
+            "substeps": comm.allgather(c.substeps),
+            "streamline_seconds": comm.allgather(c.seconds["II_streamlines"]
+                                                 - c.seconds["II_migration"]),
+            "seconds_per_stage": comm.allgather(dict(c.seconds))},
         "forces": stats,
         "reference": case.get("reference", {}),
     }

@@ -125,6 +125,16 @@ def build_operators(mesh, bc, case, dt):
                      ml[:mesh.n_own_nodes].copy())
 
 
+def check_solve(ksp, what, step):
+    """A failed iterative solve (an option chosen with -vel_/-p_ or solver.petsc_options) stops
+    the run; the reason is the same on every rank."""
+    reason = ksp.getConvergedReason()
+    if reason < 0:
+        raise RunError(f"step {step}: the {what} solver did not converge (PETSc reason {reason}, "
+                       f"{ksp.getIterationNumber()} iterations); check the -{ksp.getOptionsPrefix()}"
+                       "ksp_* options")
+
+
 @dataclass
 class State:
     V: Nodal
@@ -286,7 +296,8 @@ class Solver:
             self.migrator.run(parts, integrate)
             out = parts.status == P.OUTFLOW
             s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
-            parts.keep(~out)
+            if out.any():
+                parts.keep(~out)
             if s.step % 20 == 0:
                 parts.sort()      # memory locality for the kernels; results do not depend on it
         self.counters.seconds["II_migration"] = self.migrator.seconds
@@ -316,6 +327,7 @@ class Solver:
             with self.rhs_v as r:
                 r[self.vdof_own] = fixv.own.ravel()[self.vdof_own]
             ops.ksp_v.solve(self.rhs_v, self.dV.vec)
+            check_solve(ops.ksp_v, "viscous (vel_)", s.step + 1)
             self.Vt.own[:] = s.V.own + self.dV.own
             self.Vt.update()
 
@@ -335,6 +347,7 @@ class Solver:
             with self.rhs_p as r:
                 r[pdofs] = fixp.a[pdofs, 0]
             ops.ksp_p.solve(self.rhs_p, self.dp.vec)
+            check_solve(ops.ksp_p, "pressure (p_)", s.step + 1)
             self.dp.update()
 
         with T("VI_IX_correction"):
