@@ -163,41 +163,38 @@ class FieldSeries:
             return
         N, Nc = self.mesh.n_nodes, self.mesh.n_cells
         f = os.path.basename(self.path)
-        grids = []
-        for step, t, _ in self.entries:
-            g = f"step_{step:08d}"
-            grids.append(
-                f'  <Grid Name="{g}" GridType="Uniform">\n'
-                f'   <Time Value="{t!r}"/>\n'
-                f'   <Topology TopologyType="Triangle" NumberOfElements="{Nc}" NodesPerElement="3">\n'
-                f'    {_item(f"{f}:/mesh/cells", (Nc, 3), "i")}\n   </Topology>\n'
-                f'   <Geometry GeometryType="XY">\n    {_item(f"{f}:/mesh/points", (N, 2), "f")}\n'
-                f'   </Geometry>\n'
-                f'   <Attribute Name="velocity" AttributeType="Vector" Center="Node">\n'
-                f'    {_item(f"{f}:/{g}/velocity", (N, 3), "f")}\n   </Attribute>\n'
-                f'   <Attribute Name="pressure" AttributeType="Scalar" Center="Node">\n'
-                f'    {_item(f"{f}:/{g}/pressure", (N,), "f")}\n   </Attribute>\n'
-                f'   <Attribute Name="vorticity" AttributeType="Scalar" Center="Node">\n'
-                f'    {_item(f"{f}:/{g}/vorticity", (N,), "f")}\n   </Attribute>\n'
-                f'  </Grid>')
+        topo = (f'<Topology TopologyType="Triangle" NumberOfElements="{Nc}" NodesPerElement="3">'
+                f'{_item(f"{f}:/mesh/cells", (Nc, 3), "i")}</Topology>\n'
+                f'   <Geometry GeometryType="XY">{_item(f"{f}:/mesh/points", (N, 2), "f")}</Geometry>')
+        grids = [_grid(step, t, topo, [("velocity", f"{f}:/step_{step:08d}/velocity", (N, 3), "f"),
+                                       ("pressure", f"{f}:/step_{step:08d}/pressure", (N,), "f"),
+                                       ("vorticity", f"{f}:/step_{step:08d}/vorticity", (N,), "f")])
+                 for step, t, _ in self.entries]
         write_atomic(self.xdmf, _document("fields", grids))
         if self.particles:
             f = os.path.basename(self.ppath)
             grids = []
             for step, t, n in self.pentries:
-                g = f"step_{step:08d}"
-                grids.append(
-                    f'  <Grid Name="{g}" GridType="Uniform">\n'
-                    f'   <Time Value="{t!r}"/>\n'
-                    f'   <Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1"/>\n'
-                    f'   <Geometry GeometryType="XYZ">\n    {_item(f"{f}:/{g}/x", (n, 3), "f")}\n'
-                    f'   </Geometry>\n'
-                    f'   <Attribute Name="velocity" AttributeType="Vector" Center="Node">\n'
-                    f'    {_item(f"{f}:/{g}/v", (n, 3), "f")}\n   </Attribute>\n'
-                    f'   <Attribute Name="id" AttributeType="Scalar" Center="Node">\n'
-                    f'    {_item(f"{f}:/{g}/id", (n,), "i")}\n   </Attribute>\n'
-                    f'  </Grid>')
+                g = f"{f}:/step_{step:08d}"
+                topo = (f'<Topology TopologyType="Polyvertex" NumberOfElements="{n}" '
+                        f'NodesPerElement="1"/>\n'
+                        f'   <Geometry GeometryType="XYZ">{_item(f"{g}/x", (n, 3), "f")}</Geometry>')
+                grids.append(_grid(step, t, topo, [("velocity", f"{g}/v", (n, 3), "f"),
+                                                   ("id", f"{g}/id", (n,), "i")]))
             write_atomic(self.pxdmf, _document("particles", grids))
+
+
+def _grid(step, t, topology, attributes):
+    """One time of the series: topology and geometry, then nodal attributes (name, path, dims,
+    kind); 3-component ones are vectors."""
+    out = [f'  <Grid Name="step_{step:08d}" GridType="Uniform">', f'   <Time Value="{t!r}"/>',
+           f"   {topology}"]
+    for name, path, dims, kind in attributes:
+        typ = "Vector" if len(dims) == 2 and dims[1] == 3 else "Scalar"
+        out.append(f'   <Attribute Name="{name}" AttributeType="{typ}" Center="Node">'
+                   f"{_item(path, dims, kind)}</Attribute>")
+    out.append("  </Grid>")
+    return "\n".join(out)
 
 
 def _document(name, grids):

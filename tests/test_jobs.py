@@ -9,15 +9,18 @@ import pytest
 from conftest import ROOT
 
 
+def scaling(*args):
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "scaling.py")] + list(args),
+                       capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+
 @pytest.mark.mpi
 def test_strong_scaling_script_writes_its_table(tmp_path):
     out = tmp_path / "scaling"
-    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "scaling.py"), "strong",
-                        os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--ranks", "1", "2",
-                        "--steps", "3", "--set", "mesh.params.size=0.05", "--out", str(out)],
-                       capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-3000:]
+    scaling("strong", os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--ranks", "1", "2",
+            "--steps", "3", "--set", "mesh.params.size=0.05", "--out", str(out))
     rows = list(csv.DictReader(open(out / "runs.csv")))
     assert [int(x["ranks"]) for x in rows] == [1, 2]
     assert rows[0]["cells"] == rows[1]["cells"]
@@ -30,15 +33,9 @@ def test_strong_scaling_script_writes_its_table(tmp_path):
 @pytest.mark.mpi
 def test_weak_scaling_grows_the_mesh(tmp_path):
     out = tmp_path / "weak"
-    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "scaling.py"), "weak",
-                        os.path.join(ROOT, "cases", "cavity_re100.toml"), "--ranks", "1", "2",
-                        "--steps", "2", "--set", "mesh.params.size=0.08",
-                        "--set", "mesh.params.wall_size=0.08",
-                        "--scale", "mesh.params.size", "--scale", "mesh.params.wall_size",
-                        "--out", str(out)], capture_output=True, text=True, timeout=600, env=env,
-                       cwd=ROOT)
-    assert r.returncode == 0, r.stderr[-3000:]
+    scaling("weak", os.path.join(ROOT, "cases", "cavity_re100.toml"), "--ranks", "1", "2",
+            "--steps", "2", "--set", "mesh.params.size=0.08", "--set", "mesh.params.wall_size=0.08",
+            "--scale", "mesh.params.size", "--scale", "mesh.params.wall_size", "--out", str(out))
     rows = list(csv.DictReader(open(out / "runs.csv")))
     ratio = int(rows[1]["cells"]) / int(rows[0]["cells"])
     assert 1.5 < ratio < 2.6          # about twice the cells on twice the ranks
