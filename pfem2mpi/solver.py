@@ -387,13 +387,6 @@ class Solver:
         sp = np.linalg.norm(V.a[m.cells[:m.n_own_cells]], axis=2).mean(axis=1)
         return sp * self.dt / m.h[:m.n_own_cells]
 
-    def cfl(self, V):
-        """(max, mean) over the cells of the CFL number."""
-        c = self.cell_cfl(V)
-        mx = self.comm.allreduce(float(c.max()) if len(c) else 0.0, op=MPI.MAX)
-        tot = self.comm.allreduce(float(c.sum()), op=MPI.SUM)
-        return mx, tot / self.mesh.n_cells
-
     def balance(self, s):
         alive = self.comm.allreduce(len(s.parts), op=MPI.SUM)
         return alive, s.seeded - s.outflow - s.deleted

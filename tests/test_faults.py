@@ -15,35 +15,19 @@ from conftest import mpirun
 
 BOUND = 60.0
 
-CAVITY = """
-name = "cav"
-[mesh]
-generator = "cavity"
-params = { size = 0.1, wall_size = 0.1 }
+FLUID_TIME = """
 [fluid]
 density = 1.0
 viscosity = 0.01
 [time]
 dt = 0.02
 end = 1.0
-[boundary.lid]
-velocity = [1.0, 0.0]
-[boundary.walls]
-velocity = [0.0, 0.0]
 """
+WALLS = "[boundary.walls]\nvelocity = [0.0, 0.0]\n"
 
-SQUARE = """
-[mesh]
-file = "square.msh"
-[fluid]
-density = 1.0
-viscosity = 0.01
-[time]
-dt = 0.02
-end = 1.0
-[boundary.walls]
-velocity = [0.0, 0.0]
-"""
+CAVITY = ('name = "cav"\n[mesh]\ngenerator = "cavity"\nparams = { size = 0.1, wall_size = 0.1 }'
+          + FLUID_TIME + "[boundary.lid]\nvelocity = [1.0, 0.0]\n" + WALLS)
+SQUARE = '[mesh]\nfile = "square.msh"' + FLUID_TIME + WALLS
 
 
 def msh(centre, names=True):
