@@ -49,6 +49,10 @@ SCHEMA = {
         "theta_viscous": (float, 1.0),    # implicit viscous increment [M + theta dt K] (paper: 1/2, see solver.py)
         "theta_pressure": (float, 1.0),   # pressure increment [theta dt L + S] (paper: 1/2, see solver.py)
         "streamline_extrapolation": (float, 0.5),  # particles follow V^n + e (V^n - V^{n-1}); 0: paper
+        "pressure_gradient": (str, "trapezoidal"),  # where grad p^n acts: "trapezoidal" (half at the
+                                                    # departure, half at the arrival) or "path" (paper)
+        "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e
+                                                    # (arrival); e > 0 damps the kl = pi mode
         "petsc_options": (dict, {}),
     },
     "initial": {
@@ -74,6 +78,8 @@ SCHEMA = {
     },
     "reference": {},  # free: published values, numbers or [low, high]
 }
+# above about this max CFL, solver.pressure_gradient = "path" grows grid-scale waves (solver.py)
+PATH_CFL = 5.0
 BOUNDARY_KEYS = {"velocity": list, "pressure": (float, str)}
 EXPR_NAMES = {"x", "y", "t", "pi", "sin", "cos", "tan", "exp", "sqrt", "tanh", "abs", "minimum",
               "maximum", "where", "log"}
@@ -206,6 +212,12 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
     if not 0 <= case["solver"]["streamline_extrapolation"] <= 1:
         raise CaseError(f"{source}: solver.streamline_extrapolation must be in [0, 1]")
+    if case["solver"]["pressure_gradient"] not in ("trapezoidal", "path"):
+        raise CaseError(f"{source}: solver.pressure_gradient = {case['solver']['pressure_gradient']!r}: "
+                        "expected 'trapezoidal' or 'path'")
+    if not 0 <= case["solver"]["pressure_offcentring"] <= 0.5:
+        raise CaseError(f"{source}: solver.pressure_offcentring = "
+                        f"{case['solver']['pressure_offcentring']}: must be in [0, 1/2]")
     for k in ("theta_viscous", "theta_pressure"):
         if not 0 < case["solver"][k] <= 1:
             raise CaseError(f"{source}: solver.{k} = {case['solver'][k]}: must be in (0, 1]")

@@ -6,7 +6,7 @@ Everything happens on rank 0; the verdict is broadcast, so under mpirun all rank
 import numpy as np
 
 from .boundary import check_names
-from .config import evaluate
+from .config import PATH_CFL, evaluate
 from .mesh import cell_work, metis_partition, mesh_source, neighbours, read_gmsh
 
 
@@ -67,6 +67,9 @@ def describe(case, ranks):
                f"(the run stops above time.max_cfl = {t['max_cfl']:g}; wakes reach about 1.5 U)")
     if cfl_small > t["max_cfl"]:
         out.append("  warning: the estimate already exceeds time.max_cfl")
+    if case["solver"]["pressure_gradient"] == "path" and 1.5 * cfl_small > PATH_CFL:
+        out.append(f"  warning: solver.pressure_gradient = 'path' grows grid-scale waves above a max "
+                   f"CFL of about {PATH_CFL:g}; use 'trapezoidal' (see solver.py)")
     visc = nu * dt / h.min() ** 2
     out.append(f"viscous number nu dt / h_min^2 = {visc:.3g}")
 

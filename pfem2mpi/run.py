@@ -7,6 +7,7 @@ import numpy as np
 from mpi4py import MPI
 
 from . import checkpoint, io, xdmf
+from .config import PATH_CFL
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
 from .parallel import RunError, log, on_root
@@ -183,6 +184,10 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
                     history[b].append((s.t, fx / qref, fy / qref))
                     if comm.rank == 0:
                         logs[f"forces_{b}"].add(s.step, s.t, fx, fy, fx / qref, fy / qref)
+            if (cmax > PATH_CFL >= cfl_max and case["solver"]["pressure_gradient"] == "path"):
+                say(f"warning: max CFL {cmax:.3g} at step {s.step}: solver.pressure_gradient = 'path' "
+                    f"grows grid-scale waves above a max CFL of about {PATH_CFL:g}; consider "
+                    f"'trapezoidal' (see solver.py)")
             cfl_max = max(cfl_max, cmax)
             cfl_hist.append(cmean)
             if comm.rank == 0:

@@ -7,6 +7,7 @@ Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
   S, S_Pi  pressure stabilisation int tau grad q . (grad p - Pi), Pi the projected grad p
 
   I    a^n = M_L^-1 (-K V^n - G p^n) / rho  (= (g - Pi)^n / rho); at Dirichlet nodes dV_D/dt
+       (without the G p^n part for pressure_gradient = "trapezoidal", see below)
   II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS);
        by default V and a are extrapolated to t^{n+1/2} (V^n + e (V^n - V^{n-1}), e = 1/2)
   III  the particle increments v_p - V^n(x_p) are projected to the nodes:  dV^
@@ -30,6 +31,23 @@ theta = 1 for both, because with 1/2
 The streamline extrapolation (solver.streamline_extrapolation, 0 = the paper's V^n) makes the
 trajectories and the acceleration integral second order in time; measured on DFG 2D-2 at
 dt = 0.005 (max CFL 3.7): c_L max 1.35 -> 1.06, c_D max 3.33 -> 3.24, St 0.295 -> 0.302.
+Where grad p^n acts on the particles (solver.pressure_gradient):
+- "path" (the paper): integrated along the streamline with the viscous part, inside a^n.  With
+  the increment dp at the arrival, a pressure wave exp(ikx) of p^n leaves the factor
+  1 - F(k) in the next pressure, F the path average of exp(ikx) seen from the arrival
+  (F = (1 - exp(-ik D)) / (ik D), D = |V| dt).  |1 - F| reaches 1.26 at k D = 4.1: waves of
+  about 1.5 path lengths grow once the path spans several cells.  Measured: saw-tooth shear
+  layers on the wall-refined Re 1000 cylinder mesh at dt 0.025 (max CFL 10-14) from t ~ 4, on
+  a 47k-node DFG mesh at max CFL 6; fine at max CFL up to about 4-5 (config.PATH_CFL warns).
+- "trapezoidal" (default): half of grad p^n at the departure point (interpolated to each
+  particle before it moves) and half at the arrival (added at the nodes before IV, handed to
+  the particles with the correction VII): F = (1 + exp(-ik D)) / 2, |1 - F| <= 1 for all k
+  (neutral only at k D = pi); off-centring e (weights 1/2 - e, 1/2 + e) gives |1 - F| <= 1 - 2 e
+  at a first-order cost.  The dp solve stays incremental (a non-incremental or partly
+  incremental pressure, tried, biased c_D mean by +6% on DFG 2D-2: the mismatch of L and the
+  lumped C M_L^-1 G acts on all of p instead of on dp).  Measured on DFG 2D-2 at dt 0.005
+  (max CFL 3.4): c_D max 3.283, c_L max 1.094, St 0.301 (path: 3.243, 1.060, 0.302); stable on
+  the Re 1000 mesh at dt 0.025.
 The matrices of IV and V are constant: assembled and factorised once (MUMPS) per run (dt is
 fixed during a run).
 """
@@ -207,6 +225,9 @@ class Solver:
         self.theta = case["solver"]["theta_pressure"]
         self.pc = case["particles"]
         self.extrapolation = case["solver"]["streamline_extrapolation"]
+        self.pressure_gradient = case["solver"]["pressure_gradient"]
+        eps = case["solver"]["pressure_offcentring"]
+        self.w_departure, self.w_arrival = 0.5 - eps, 0.5 + eps
         self.bc = setup_bc(mesh, case)
         self.dt = case["time"]["dt"]
         self.ops = build_operators(mesh, self.bc, case, self.dt)
@@ -225,6 +246,7 @@ class Solver:
         self.Vt = Nodal(mesh, 2)
         self.dPi = Nodal(mesh, 2)
         self.corr = Nodal(mesh, 2)
+        self.kick = Nodal(mesh, 2)
         self.dp = Nodal(mesh, 1)
         self.work2 = Nodal(mesh, 2)
         self.rhs_v = self.ops.K.createVecLeft()
@@ -265,8 +287,10 @@ class Solver:
         with T("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
             ops.K.mult(s.V.vec, self.A.vec)                   # K V
-            self.A.own[:] = -(self.A.own + self.Pi.own) / (rho * self.ops.ml[:, None])
+            w = 1.0 if self.pressure_gradient == "path" else 0.0   # p^n along the path or not
+            self.A.own[:] = -(self.A.own + w * self.Pi.own) / (rho * self.ops.ml[:, None])
             self.Pi.own[:] /= self.ops.ml[:, None]
+            self.Pi.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
             self.A.update()
 
@@ -280,6 +304,13 @@ class Solver:
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
 
         parts = s.parts
+        if self.pressure_gradient == "trapezoidal":
+            with T("I_acceleration"):      # departure half of grad p^n (zero at Dirichlet nodes,
+                self.kick.a[:] = self.Pi.a  # whose known acceleration A carries it)
+                self.kick.a[bc.vel_nodes] = 0.0
+                dv = np.empty_like(parts.v)
+                P.interpolate(self.kick.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
+                parts.v -= (self.w_departure * dt / rho) * dv
         with T("II_streamlines"):
             P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
@@ -313,6 +344,12 @@ class Solver:
                 empty, self.node_cell, Vs, As, dt, self.pc["substep_courant"],
                 self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,
                 bc.edge_kind, self.node_h, self.dVhh.a)
+            if self.pressure_gradient == "trapezoidal":
+                # the arrival half of grad p^n, at the nodes; a node no particle reached takes
+                # its departure half at the node too (the backtracked path is not stored)
+                self.kick.a[:] = -(self.w_arrival * dt / rho) * self.Pi.a
+                self.dVhh.a[:] += self.kick.a
+                self.dVhh.a[empty] -= (self.w_departure * dt / rho) * self.Pi.a[empty]
             self.dVhh.update()
             self.counters.empty_nodes += len(empty)
 
@@ -359,6 +396,8 @@ class Solver:
             s.V.update()
             # particle correction: the nodal change since the projection
             self.corr.a[:] = s.V.a - (V0 + self.dVhh.a)
+            if self.pressure_gradient == "trapezoidal":
+                self.corr.a[:] += self.kick.a      # the particles did not get the arrival half yet
             dv = np.empty_like(parts.v)
             P.interpolate(self.corr.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
             parts.v += dv

@@ -63,6 +63,8 @@ def test_override_and_defaults(tmp_path):
     (["boundary.lid.velocity=['2*(x', 0]"], "does not parse"),
     (["boundary.lid.speed=1"], "speed"),
     (["forces.boundaries=['cylinder']"], "cylinder"),
+    (["solver.pressure_gradient='midpoint'"], "pressure_gradient"),
+    (["solver.pressure_offcentring=0.7"], "pressure_offcentring"),
 ])
 def test_bad_values_name_the_problem(tmp_path, override, message):
     with pytest.raises(CaseError, match=message.replace("(", r"\(")):

@@ -142,6 +142,19 @@ def test_check_command_describes_the_run(tmp_path, n):
     assert f"particles: {3 * cells * 2} at the start" in out
     assert "partition for 3 ranks" in out
     assert not (tmp_path / "results").exists()               # nothing was run
+    assert "warning: solver.pressure_gradient = 'path'" not in out   # max CFL < 5, default scheme
+
+
+def test_check_command_warns_of_the_path_scheme_at_large_cfl(tmp_path):
+    (tmp_path / "case.toml").write_text(CAVITY)
+    args = ["check", str(tmp_path / "case.toml"), "--set", "time.dt=0.5"]
+    r = mpirun(1, args + ["--set", "solver.pressure_gradient='path'"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "warning: solver.pressure_gradient = 'path' grows grid-scale waves" in r.stdout
+    cfl = float(__import__("re").search(r"([\d.]+) in the smallest cell", r.stdout).group(1))
+    assert cfl * 1.5 > 5.0
+    r = mpirun(1, args, timeout=3 * BOUND)                    # the default: trapezoidal
+    assert r.returncode == 0 and "warning: solver.pressure_gradient" not in r.stdout
 
 
 # ----------------------------------------------------------------------------- faults mid-run

@@ -1,0 +1,70 @@
+"""The two placements of grad p^n (solver.pressure_gradient, see solver.py) on a flow whose
+answer is known: plane Poiseuille flow started from its exact profile, run at max CFL about 6.
+
+Both must hold the parabolic profile and the exact pressure gradient: the trapezoidal split (half
+of grad p^n at the departure point, half at the arrival nodes) is consistent in a steady state,
+like the paper's path integral.
+"""
+import os
+
+import numpy as np
+import pytest
+
+from conftest import mpirun
+
+GEO = """
+SetFactory("OpenCASCADE");
+Rectangle(1) = {0, 0, 0, 4, 1};
+Physical Curve("walls") = {1, 3};
+Physical Curve("outlet") = {2};
+Physical Curve("inlet") = {4};
+Physical Surface("fluid") = {1};
+Mesh.MeshSizeMin = 0.1;
+Mesh.MeshSizeMax = 0.1;
+"""
+
+CASE = """
+name = "poiseuille"
+[mesh]
+file = "channel.geo"
+[fluid]
+density = 1.0
+viscosity = 0.01
+[time]
+dt = 0.6                  # max CFL about 6 (U_max 1, h about 0.1)
+end = 12.0
+[initial]
+velocity = ["4*y*(1-y)", "0"]
+[boundary.inlet]
+velocity = ["4*y*(1-y)", "0"]
+[boundary.walls]
+velocity = [0, 0]
+[boundary.outlet]
+pressure = 0.0
+[solver]
+pressure_gradient = "{scheme}"
+[output]
+progress_every = 1000
+"""
+
+
+@pytest.mark.parametrize("scheme", ["trapezoidal", "path"])
+def test_poiseuille_held_at_large_cfl(tmp_path, scheme):
+    (tmp_path / "channel.geo").write_text(GEO)
+    (tmp_path / "case.toml").write_text(CASE.replace("{scheme}", scheme))
+    r = mpirun(2, [str(tmp_path / "case.toml"), "--out", str(tmp_path / "run"), "--quiet"],
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-3000:]
+    f = np.load(tmp_path / "run" / "fields.npz")
+    x, V, p = f["points"], f["velocity"], f["pressure"].ravel()
+    # away from the inlet (where reseeded particles enter) and the outlet (whose natural condition
+    # of the symmetric-gradient form is not Poiseuille's)
+    mid = (x[:, 0] >= 1.0) & (x[:, 0] <= 3.5)
+    err_u = np.abs(V[mid, 0] - 4 * x[mid, 1] * (1 - x[mid, 1])).max()
+    err_v = np.abs(V[mid, 1]).max()
+    # mu u'' = dp/dx = -8 mu = -0.08
+    slope = np.polyfit(x[mid, 0], p[mid], 1)[0]
+    print(f"{scheme}: max |u - exact| {err_u:.2e}, max |v| {err_v:.2e}, dp/dx {slope:.5f} (-0.08)")
+    assert err_u < 0.02          # measured 0.011 (both)
+    assert err_v < 0.02          # measured 0.013
+    assert abs(slope + 0.08) < 0.08 * 0.03
