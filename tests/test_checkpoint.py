@@ -263,3 +263,16 @@ def test_checkpoint_of_another_mesh(base, tmp_path, n):
     r = mpirun(n, [str(case), "--out", str(d), "--restart", "latest"] + args)
     assert r.returncode == 2
     assert "written for another mesh" in r.stderr, r.stderr[-2000:]
+
+
+@pytest.mark.mpi
+def test_exact_continuation_trapezoidal(base):
+    """The trapezoidal pressure gradient keeps no state beyond the checkpoint's (1 rank: bitwise)."""
+    trap = ["--set", "solver.pressure_gradient='trapezoidal'", "--set", "checkpoint.every=3"]
+    ref, cont = base / "trap_ref", base / "trap_cont"
+    run(1, ref, "--steps", "6", *trap)
+    run(1, cont, "--restart", ckpt(ref, 3), "--steps", "3", *trap)
+    assert_close(forces(ref), forces(cont), 0.0, exact=True)
+    fa, fb = np.load(ref / "fields.npz"), np.load(cont / "fields.npz")
+    for k in ("velocity", "pressure"):
+        assert np.array_equal(fa[k], fb[k]), k

@@ -15,18 +15,21 @@ from conftest import ROOT, mpirun
 
 COARSE = ["--set", "mesh.params.size=0.04", "--set", "mesh.params.cylinder_size=0.01",
           "--set", "mesh.params.wake_size=0.02", "--steps", "20", "--quiet"]
-CASES = {"dfg_2d1": [], "dfg_2d2": ["--set", "time.dt=0.01"]}   # dt 0.01: max CFL about 2 at 2D-2
+# dt 0.01: max CFL about 2 at 2D-2; "trapezoidal" (the default scheme; the case files pin "path")
+# at dt 0.02, max CFL about 4
+CASES = {"dfg_2d1": [], "dfg_2d2": ["--set", "time.dt=0.01"],
+         "dfg_2d2 trapezoidal": ["--set", "time.dt=0.02", "--set", "solver.pressure_gradient='trapezoidal'"]}
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
 def runs(request, tmp_path_factory):
     name = request.param
-    base = tmp_path_factory.mktemp(name)
+    base = tmp_path_factory.mktemp(name.replace(" ", "_"))
     env = {"PFEM2MPI_CACHE": str(base / "cache")}
     out = {}
     for n in (1, 2, 3):
         d = base / f"n{n}"
-        r = mpirun(n, [os.path.join(ROOT, "cases", f"{name}.toml"), "--out", str(d)]
+        r = mpirun(n, [os.path.join(ROOT, "cases", f"{name.split()[0]}.toml"), "--out", str(d)]
                    + COARSE + CASES[name], env=env)
         assert r.returncode == 0, r.stderr[-3000:]
         out[n] = {"fields": dict(np.load(d / "fields.npz")),
