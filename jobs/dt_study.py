@@ -40,7 +40,9 @@ def main():
         for s in a.set:
             cmd += ["--set", s]
         if not (a.reuse and os.path.exists(os.path.join(out, "summary.json"))):
-            subprocess.run(cmd, check=True)
+            # os.environ, not the inherited environment: importing pfem2mpi made this process an MPI
+            # singleton, and an mpirun started with its environment exits 1 without a word
+            subprocess.run(cmd, check=True, env=dict(os.environ))
         s = json.load(open(os.path.join(out, "summary.json")))
         h = read_forces(os.path.join(out, "forces_cylinder.csv"))
         f = statistics(h["time"], h["cd"], h["cl"], a.end - 3, 1.0, 0.1)

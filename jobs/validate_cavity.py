@@ -46,7 +46,9 @@ def main():
                os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", out, "--quiet"]
         for s in a.set:
             cmd += ["--set", s]
-        subprocess.run(cmd, check=True)
+        # os.environ, not the inherited environment: importing pfem2mpi made this process an MPI
+        # singleton, and an mpirun started with its environment exits 1 without a word
+        subprocess.run(cmd, check=True, env=dict(os.environ))
         f = dict(np.load(os.path.join(out, "fields.npz")))
         s = json.load(open(os.path.join(out, "summary.json")))
         u, v = ghia(re)

@@ -39,3 +39,21 @@ def test_weak_scaling_grows_the_mesh(tmp_path):
     rows = list(csv.DictReader(open(out / "runs.csv")))
     ratio = int(rows[1]["cells"]) / int(rows[0]["cells"])
     assert 1.5 < ratio < 2.6          # about twice the cells on twice the ranks
+
+
+@pytest.mark.mpi
+def test_dt_study_script_launches_its_runs(tmp_path):
+    """The script imports pfem2mpi (an MPI singleton) and then starts mpirun: the child must get a
+    clean environment, or it exits 1 silently."""
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1",
+               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    out = tmp_path / "dt"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "dt_study.py"), "--dts", "0.02",
+                        "--end", "3.2", "--set", "mesh.params.size=0.05", "--set",
+                        "mesh.params.cylinder_size=0.02", "--set", "mesh.params.wake_size=0.03",
+                        "--out", str(out)], capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = (out / "table.md").read_text()
+    assert "| 0.02 |" in table
+    cfl = float(table.split("| 0.02 |")[1].split("|")[0])
+    assert 0.0 < cfl < 40.0
