@@ -1,6 +1,7 @@
 """A whole run: mesh, solver, time loop with forces and progress, run directory, summary."""
 import os
 import signal
+import sys
 import time
 
 import numpy as np
@@ -184,10 +185,12 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
                     history[b].append((s.t, fx / qref, fy / qref))
                     if comm.rank == 0:
                         logs[f"forces_{b}"].add(s.step, s.t, fx, fy, fx / qref, fy / qref)
-            if (cmax > PATH_CFL >= cfl_max and case["solver"]["pressure_gradient"] == "path"):
-                say(f"warning: max CFL {cmax:.3g} at step {s.step}: solver.pressure_gradient = 'path' "
-                    f"grows grid-scale waves above a max CFL of about {PATH_CFL:g}; consider "
-                    f"'trapezoidal' (see solver.py)")
+            if (cmax > PATH_CFL >= cfl_max and case["solver"]["pressure_gradient"] == "path"
+                    and comm.rank == 0):          # a warning: printed even with --quiet
+                print(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."
+                      f"pressure_gradient = 'path' grows grid-scale waves above a max CFL of "
+                      f"about {PATH_CFL:g}; consider 'trapezoidal' (see solver.py)",
+                      file=sys.stderr, flush=True)
             cfl_max = max(cfl_max, cmax)
             cfl_hist.append(cmean)
             if comm.rank == 0:

@@ -246,7 +246,9 @@ class Solver:
         self.Vt = Nodal(mesh, 2)
         self.dPi = Nodal(mesh, 2)
         self.corr = Nodal(mesh, 2)
-        self.kick = Nodal(mesh, 2)
+        self.grad_free = np.ones((len(mesh.points), 1))     # 0 at Dirichlet velocity nodes
+        self.grad_free[self.bc.vel_nodes] = 0.0
+        self.arrival_kick = np.zeros((len(mesh.points), 2))  # the arrival half, for step VII
         self.dp = Nodal(mesh, 1)
         self.work2 = Nodal(mesh, 2)
         self.rhs_v = self.ops.K.createVecLeft()
@@ -306,10 +308,9 @@ class Solver:
         parts = s.parts
         if self.pressure_gradient == "trapezoidal":
             with T("I_acceleration"):      # departure half of grad p^n (zero at Dirichlet nodes,
-                self.kick.a[:] = self.Pi.a  # whose known acceleration A carries it)
-                self.kick.a[bc.vel_nodes] = 0.0
-                dv = np.empty_like(parts.v)
-                P.interpolate(self.kick.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
+                dv = np.empty_like(parts.v)  # whose known acceleration A carries it)
+                P.interpolate(self.grad_free * self.Pi.a, parts.x, parts.cell, mesh.cells,
+                              mesh.bary, dv)
                 parts.v -= (self.w_departure * dt / rho) * dv
         with T("II_streamlines"):
             P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
@@ -347,8 +348,8 @@ class Solver:
             if self.pressure_gradient == "trapezoidal":
                 # the arrival half of grad p^n, at the nodes; a node no particle reached takes
                 # its departure half at the node too (the backtracked path is not stored)
-                self.kick.a[:] = -(self.w_arrival * dt / rho) * self.Pi.a
-                self.dVhh.a[:] += self.kick.a
+                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * self.Pi.a
+                self.dVhh.a[:] += self.arrival_kick
                 self.dVhh.a[empty] -= (self.w_departure * dt / rho) * self.Pi.a[empty]
             self.dVhh.update()
             self.counters.empty_nodes += len(empty)
@@ -397,7 +398,7 @@ class Solver:
             # particle correction: the nodal change since the projection
             self.corr.a[:] = s.V.a - (V0 + self.dVhh.a)
             if self.pressure_gradient == "trapezoidal":
-                self.corr.a[:] += self.kick.a      # the particles did not get the arrival half yet
+                self.corr.a[:] += self.arrival_kick   # the particles did not get the arrival half yet
             dv = np.empty_like(parts.v)
             P.interpolate(self.corr.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
             parts.v += dv

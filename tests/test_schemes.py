@@ -5,6 +5,7 @@ Both must hold the parabolic profile and the exact pressure gradient: the trapez
 of grad p^n at the departure point, half at the arrival nodes) is consistent in a steady state,
 like the paper's path integral.
 """
+import json
 import os
 
 import numpy as np
@@ -55,6 +56,10 @@ def test_poiseuille_held_at_large_cfl(tmp_path, scheme):
     r = mpirun(2, [str(tmp_path / "case.toml"), "--out", str(tmp_path / "run"), "--quiet"],
                env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
     assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["cfl_max"] > 5.0                  # the large-CFL regime (measured 6.6)
+    # the path scheme warns above max CFL 5, once, even with --quiet
+    assert r.stderr.count("warning: max CFL") == (1 if scheme == "path" else 0), r.stderr[-2000:]
     f = np.load(tmp_path / "run" / "fields.npz")
     x, V, p = f["points"], f["velocity"], f["pressure"].ravel()
     # away from the inlet (where reseeded particles enter) and the outlet (whose natural condition
