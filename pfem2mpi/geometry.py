@@ -71,7 +71,10 @@ def _new_model(name):
     own = not _gmsh_initialized()
     if own:
         gmsh.initialize(readConfigFiles=False)  # no user gmshrc: deterministic
-        gmsh.option.setNumber("General.Terminal", 0)
+        # errors only, but printed: a fatal gmsh error exits the process, and with the
+        # terminal off it would do so without a word
+        gmsh.option.setNumber("General.Terminal", 1)
+        gmsh.option.setNumber("General.Verbosity", 1)
     gmsh.model.add(name)
     try:
         yield

@@ -88,7 +88,10 @@ def read_gmsh(path, size_factor=1.0):
     if own:
         gmsh.initialize(readConfigFiles=False)
     try:
-        gmsh.option.setNumber("General.Terminal", 0)
+        # errors only, but printed: a fatal gmsh error exits the process, and with the
+        # terminal off it would do so without a word
+        gmsh.option.setNumber("General.Terminal", 1)
+        gmsh.option.setNumber("General.Verbosity", 1)
         gmsh.clear()
         try:
             gmsh.open(path)
