@@ -93,11 +93,12 @@ def setup(mesh, case):
         if "pressure" in bc:
             p_expr.append((bc["pressure"], np.isin(p_nodes, mesh.boundary_nodes(name))))
 
-    # with no pressure boundary anywhere the pressure is fixed at the node with PETSc number 0
+    # with no pressure boundary anywhere the pressure is fixed at mesh (file) node 0, whatever
+    # the rank count (every local copy of it)
     has_p = mesh.comm.allreduce(len(p_nodes) > 0, op=MPI.LOR)
     pinned = not has_p
     if pinned:
-        zero = np.flatnonzero(mesh.node_gid == 0)
+        zero = np.flatnonzero(mesh.node_mid == 0)
         p_nodes = zero.astype(np.int64)
         p_expr = [(0.0, np.ones(len(zero), dtype=bool))]
 

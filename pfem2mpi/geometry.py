@@ -206,19 +206,27 @@ def cavity(params, path):
 
 def cylinder_box(params, path):
     """Flow past a cylinder at Re=1000 (the PFEM-2 paper's case): box
-    [-5,15]x[-5,5] minus the cylinder of diameter 1 centred at the origin.
+    [-upstream, downstream] x [-half_width, half_width] minus the cylinder of
+    diameter 1 centred at the origin (the paper: 5, 15, 5).
 
-    Names: "inlet" (x=-5), "outlet" (x=15), "sides" (y=-5, y=5), "cylinder".
+    Names: "inlet" (x=-upstream), "outlet" (x=downstream), "sides"
+    (y=-half_width, y=half_width), "cylinder".
     Params: size (far field, 0.5), cylinder_size (0.03),
-    wake_size (box x in [0.5,10], y in [-2,2]; 0.034).
+    wake_size (box x in [0.5,10], y in [-2,2]; 0.034), upstream (5),
+    downstream (15), half_width (5).
     The size grows from cylinder_size at distance 0.1 from the cylinder to
     size at distance 2, and from wake_size to size within 2 of the wake box.
     Defaults give 44,018 nodes / 87,811 triangles (the paper: 44,520 / 88,000).
     """
-    p = _params("cylinder_box", params, size=0.5, cylinder_size=0.03, wake_size=0.034)
+    p = _params("cylinder_box", params, size=0.5, cylinder_size=0.03, wake_size=0.034,
+                upstream=5.0, downstream=15.0, half_width=5.0)
+    for key, low in (("upstream", 1.0), ("downstream", 10.0), ("half_width", 2.5)):
+        if not p[key] >= low:
+            raise ValueError(f"cylinder_box: parameter {key!r} must be >= {low} "
+                             f"(the cylinder and the wake box must fit), got {p[key]!r}")
     with _new_model("cylinder_box"):
         occ = gmsh.model.occ
-        outer, sides = _rectangle(-5.0, -5.0, 15.0, 5.0)
+        outer, sides = _rectangle(-p["upstream"], -p["half_width"], p["downstream"], p["half_width"])
         cylinder = occ.addCircle(0.0, 0.0, 0.0, 0.5)
         surface = occ.addPlaneSurface([outer, occ.addCurveLoop([cylinder])])
         groups = {"inlet": [sides["left"]], "outlet": [sides["right"]],

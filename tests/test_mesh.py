@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pfem2mpi.mesh import HALO, INTERIOR, metis_partition, read_gmsh
+from pfem2mpi.mesh import HALO, INTERIOR, hilbert_key, metis_partition, read_gmsh
 from pfem2mpi.parallel import RunError
 
 from conftest import local_meshes
@@ -54,6 +54,30 @@ def test_local_meshes_cover_and_overlap(dfg_gm, nparts):
         assert ((m.edge_bnd >= 0) == (m.nbr == INTERIOR)).all()
         assert (m.cell_owner[:m.n_own_cells] == r).all()
         assert (m.cell_owner[m.n_own_cells:] != r).all()
+
+
+def test_hilbert_key_visits_a_grid_cell_by_cell():
+    # on an 8 x 8 grid the curve is a permutation whose consecutive points are grid neighbours
+    i, j = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
+    xy = np.stack([i.ravel(), j.ravel()], axis=1).astype(float)
+    key = hilbert_key(xy, bits=3)
+    assert np.array_equal(np.sort(key), np.arange(64))
+    path = xy[np.argsort(key)]
+    assert np.abs(np.diff(path, axis=0)).sum(axis=1).max() == 1.0
+    assert np.array_equal(path[0], [0, 0]) and np.array_equal(path[-1], [7, 0])
+
+
+@pytest.mark.parametrize("nparts", [1, 2])
+def test_local_cells_and_nodes_are_in_locality_order(dfg_gm, nparts):
+    # neighbouring cells (and the nodes of a cell) are close in the local numbering: the
+    # median index distance is a few entries, against thousands in the gmsh file's order
+    for m in local_meshes(dfg_gm, nparts):
+        c = np.repeat(np.arange(len(m.nbr)), 3).reshape(-1, 3)
+        ok = m.nbr >= 0
+        assert np.median(np.abs(m.nbr[ok] - c[ok])) <= 10
+        own = m.cells[:m.n_own_cells]
+        assert np.median(own.max(axis=1) - own.min(axis=1)) <= 20
+        assert np.all(np.diff(m.node_gid[:m.n_own_nodes]) == 1)        # PETSc rows follow the same order
 
 
 def test_missing_mesh_file_is_a_clear_error(tmp_path):
