@@ -126,15 +126,37 @@ class Triplets:
         return A
 
 
-def lu_solver(comm, A, prefix):
-    """A KSP that factorises A once (MUMPS LU by default); `-<prefix>...` options override."""
+REDUNDANT_MAX_ROWS = 100_000
+
+
+def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
+    """A KSP that factorises A once; `-<prefix>...` options (or solver.petsc_options) override.
+
+    Default (unless -<prefix>pc_type or -<prefix>pc_factor_mat_solver_type is given): on one
+    rank, or for a matrix of more than `redundant_max_rows` rows, MUMPS's
+    parallel LU; on several ranks and a smaller matrix, every rank factorises the whole matrix
+    with PETSc's own LU in nested-dissection order (PCREDUNDANT): the triangular solves of
+    each step then need no communication but one gather and scatter of the vector, which on
+    2 ranks made the pressure solve 2-4 times faster than MUMPS's distributed solve (DFG 2D-2,
+    12k rows; Re 1000 cylinder, 46k rows).  Memory: each rank holds the whole factor (for
+    100k rows of a 2D P1 Laplacian, of the order of 100 MB).
+    """
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
     ksp.setType("preonly")
     pc = ksp.getPC()
-    pc.setType("lu")
-    pc.setFactorSolverType("mumps")
+    opts = PETSc.Options()
+    chosen = opts.hasName(prefix + "pc_type") or opts.hasName(prefix + "pc_factor_mat_solver_type")
+    if comm.size > 1 and A.getSize()[0] <= redundant_max_rows and not chosen:
+        pc.setType("redundant")
+        for key, value in (("redundant_pc_type", "lu"),
+                           ("redundant_pc_factor_mat_ordering_type", "nd")):
+            if not opts.hasName(prefix + key):
+                opts[prefix + key] = value
+    else:
+        pc.setType("lu")
+        pc.setFactorSolverType("mumps")
     ksp.setFromOptions()
     ksp.setUp()
     return ksp

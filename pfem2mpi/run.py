@@ -145,6 +145,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     here = restart is not None and checkpoint.belongs_to(ck_path, out_dir)
     stopped, ck_last, ck_seconds = None, (s.step if here else -1), 0.0
     first_step = s.step
+    substeps0 = solver.counters.substeps     # a restart restores the run's total on rank 0
     # a copy of the state before each step, to checkpoint the last good one after a blow-up
     keep_good = bool(ck["every"] or ck["at_end"])
     loop0 = time.perf_counter()
@@ -253,15 +254,16 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         "load_balance": {   # per rank: owned cells, particles, sub-steps, streamline compute time
             "cells": comm.allgather(mesh.n_own_cells),
             "particles": comm.allgather(len(s.parts)),
-            "substeps": comm.allgather(c.substeps),
+            "substeps": comm.allgather(c.substeps - substeps0),   # this run's, not the restored
             "streamline_seconds": comm.allgather(c.seconds["II_streamlines"]
                                                  - c.seconds["II_migration"]),
             "seconds_per_stage": comm.allgather(dict(c.seconds))},
         "forces": stats,
         "reference": case.get("reference", {}),
     }
-    summary["substeps_per_second_per_core"] = (
-        summary["substeps"] / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
+    summary["substeps_per_second_per_core"] = (   # this run's sub-steps over this run's seconds
+        comm.allreduce(c.substeps - substeps0, op=MPI.SUM)
+        / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
     gather_fields(comm, mesh, s, out_dir)
     if comm.rank == 0:
         io.write_summary(out_dir, summary)
