@@ -155,3 +155,17 @@ def test_unknown_param(tmp_path):
     for key in ("size", "cylinder_size", "wake_size"):
         assert key in str(err.value)
     assert not os.listdir(tmp_path)
+
+
+def test_cylinder_box_extents(tmp_path):
+    # a wider box: the fluid area is the new rectangle minus the cylinder, the inlet at x = -8
+    path = tmp_path / "wide.msh"
+    geometry.generate("cylinder_box", {"size": 2.0, "cylinder_size": 0.1, "wake_size": 0.5,
+                                       "upstream": 8.0, "downstream": 20.0, "half_width": 9.0},
+                      str(path))
+    names, tri, xy, edges = read_mesh(path)
+    area = abs(triangle_areas(tri, xy).sum())
+    assert area == pytest.approx(28.0 * 18.0 - math.pi / 4, rel=5e-3)
+    assert xy[:, 0].min() == pytest.approx(-8.0) and xy[:, 1].max() == pytest.approx(9.0)
+    with pytest.raises(ValueError, match="half_width"):
+        geometry.generate("cylinder_box", {"half_width": 1.0}, str(tmp_path / "x.msh"))
