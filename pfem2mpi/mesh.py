@@ -250,11 +250,12 @@ def boundary_map(gm, nbr, ekey):
 
 # ---------------------------------------------------------------------------------- partition
 def cell_work(gm, case):
-    """Expected cost of each cell in a step, for a balanced partition: a fixed part (the FEM
-    stages and the per-particle work, about the same in every cell) plus the streamline
-    sub-steps per particle, which grow as U dt / h (U: the largest initial or boundary speed).
-    The fixed part, 6, was tuned on DFG 2D-2 with 2 ranks (3 overloads the coarse side, 9 the
-    cylinder side; a heuristic, see summary.json load_balance for the outcome)."""
+    """Expected cost of each cell in a step, as two balance constraints (Nc, 2): the FEM stages
+    and the per-particle work (1 per cell: about the same in every cell), and the streamline
+    sub-steps of its particles, which grow as U dt / h (U: the largest initial or boundary speed;
+    on DFG 2D-2 this estimate put 56% of the sub-steps on the cylinder's rank, and 57% were
+    measured).  The stages are separated by exchanges, so each one must be balanced by itself:
+    a single mixed weight left one rank with 35% more sub-steps and the other waiting."""
     from .config import evaluate
     p = gm.points[gm.cells]
     h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
@@ -268,38 +269,39 @@ def cell_work(gm, case):
     pc = case["particles"]
     nsub = np.clip(np.ceil(U * case["time"]["dt"] / (pc["substep_courant"] * h)), 1,
                    pc["max_substeps"])
-    return (6 + nsub).astype(np.int64)
+    return np.stack([np.ones(len(h)), nsub], axis=1).astype(np.int64)
 
 
 def metis_partition(cells, n_nodes, nparts, weights=None):
-    """Cell partition with METIS_PartMeshDual (Debian's libmetis5, 32-bit indices), balancing
-    the sum of `weights` (default: the cell count)."""
+    """Cell partition by METIS (Debian's libmetis5, 32-bit indices) of the cells' dual graph
+    (neighbours across an edge), balancing the cell count, or every column of `weights`
+    ((Nc,) or (Nc, ncon): METIS's multi-constraint k-way partition)."""
     if nparts == 1:
         return np.zeros(len(cells), dtype=np.int64)
     name = ctypes.util.find_library("metis") or "libmetis.so.5"
     lib = ctypes.CDLL(name)
     idx = ctypes.c_int32
     P = ctypes.POINTER(idx)
-    ne, nn = idx(len(cells)), idx(n_nodes)
-    eptr = np.arange(0, 3 * len(cells) + 1, 3, dtype=np.int32)
-    eind = np.ascontiguousarray(cells, dtype=np.int32).ravel()
+    nbr, _ = neighbours(np.asarray(cells, dtype=np.int64), n_nodes)
+    ok = nbr >= 0
+    xadj = np.concatenate([[0], np.cumsum(ok.sum(axis=1))]).astype(np.int32)
+    adjncy = np.ascontiguousarray(nbr[ok], dtype=np.int32)
+    w = np.ones((len(cells), 1)) if weights is None else np.asarray(weights).reshape(len(cells), -1)
+    vwgt = np.ascontiguousarray(np.maximum(w, 1), dtype=np.int32)
+    ncon = vwgt.shape[1]
     opts = np.zeros(40, dtype=np.int32)
     lib.METIS_SetDefaultOptions(opts.ctypes.data_as(P))
-    epart = np.zeros(len(cells), dtype=np.int32)
-    npart = np.zeros(n_nodes, dtype=np.int32)
+    part = np.zeros(len(cells), dtype=np.int32)
     objval = idx(0)
-    vwgt = None
-    if weights is not None:
-        w = np.ascontiguousarray(weights, dtype=np.int32)
-        vwgt = w.ctypes.data_as(P)
-    status = lib.METIS_PartMeshDual(ctypes.byref(ne), ctypes.byref(nn), eptr.ctypes.data_as(P),
-                                    eind.ctypes.data_as(P), vwgt, None, ctypes.byref(idx(2)),
-                                    ctypes.byref(idx(nparts)), None, opts.ctypes.data_as(P),
-                                    ctypes.byref(objval), epart.ctypes.data_as(P),
-                                    npart.ctypes.data_as(P))
+    ubvec = np.full(ncon, 1.02, dtype=np.float32)     # at most 2% above the mean, each
+    status = lib.METIS_PartGraphKway(
+        ctypes.byref(idx(len(cells))), ctypes.byref(idx(ncon)), xadj.ctypes.data_as(P),
+        adjncy.ctypes.data_as(P), vwgt.ctypes.data_as(P), None, None,
+        ctypes.byref(idx(nparts)), None, ubvec.ctypes.data_as(ctypes.POINTER(ctypes.c_float)),
+        opts.ctypes.data_as(P), ctypes.byref(objval), part.ctypes.data_as(P))
     if status != 1:
-        raise RunError(f"METIS_PartMeshDual failed with status {status}")
-    part = epart.astype(np.int64)
+        raise RunError(f"METIS_PartGraphKway failed with status {status}")
+    part = part.astype(np.int64)
     if len(np.unique(part)) != nparts:
         raise RunError(f"METIS gave {len(np.unique(part))} non-empty parts for {nparts} ranks: "
                        "the mesh is too small for this many ranks")

@@ -83,11 +83,12 @@ def describe(case, ranks):
         work = cell_work(gm, case)
         part = metis_partition(gm.cells, N, ranks, work)
         cnt = np.bincount(part, minlength=ranks)
-        wk = np.bincount(part, weights=work, minlength=ranks)
+        sub = np.bincount(part, weights=work[:, 1], minlength=ranks)
         cut = int(((nbr >= 0) & (part[np.maximum(nbr, 0)] != part[:, None])).sum() // 2)
-        out.append(f"partition for {ranks} ranks (METIS, cells weighted by their expected work): "
-                   f"cells per rank {cnt.min()} - {cnt.max()}, work imbalance "
-                   f"{wk.max() / wk.mean():.3f}, {cut} cut edges")
+        out.append(f"partition for {ranks} ranks (METIS, balancing cells and expected streamline "
+                   f"sub-steps): cells per rank {cnt.min()} - {cnt.max()}, imbalance (max / mean) "
+                   f"of cells {cnt.max() / cnt.mean():.3f} and of sub-steps "
+                   f"{sub.max() / sub.mean():.3f}, {cut} cut edges")
     else:
         out.append("partition: 1 rank (give --ranks N to see a METIS partition)")
     ck, o = case["checkpoint"], case["output"]

@@ -141,6 +141,9 @@ def test_check_command_describes_the_run(tmp_path, n):
     assert 0.0 < cfl < 10.0
     assert f"particles: {3 * cells * 2} at the start" in out
     assert "partition for 3 ranks" in out
+    imb = [float(x) for x in __import__("re").search(
+        r"of cells ([\d.]+) and of sub-steps ([\d.]+)", out).groups()]
+    assert max(imb) < 1.05 and min(imb) >= 1.0
     assert not (tmp_path / "results").exists()               # nothing was run
     assert "warning: solver.pressure_gradient = 'path'" not in out   # max CFL < 5, default scheme
 

@@ -27,6 +27,21 @@ def test_metis_partition_is_balanced(dfg_gm, nparts):
     assert counts.max() / counts.mean() < 1.1
 
 
+@pytest.mark.parametrize("nparts", [2, 3])
+def test_two_constraint_partition_balances_cells_and_substeps(dfg_gm, nparts):
+    # sub-steps concentrated near the cylinder (as U dt / h): a single weight could balance
+    # their sum only with unequal cell counts; the two-constraint partition balances both
+    gm = dfg_gm
+    c = gm.points[gm.cells].mean(axis=1)
+    nsub = np.ceil(20.0 / (1.0 + 40.0 * np.hypot(c[:, 0] - 0.2, c[:, 1] - 0.2))).astype(np.int64)
+    part = metis_partition(gm.cells, len(gm.points), nparts, np.stack([np.ones_like(nsub), nsub], 1))
+    cells = np.bincount(part, minlength=nparts)
+    sub = np.bincount(part, weights=nsub, minlength=nparts)
+    assert cells.max() / cells.mean() < 1.03
+    assert sub.max() / sub.mean() < 1.03
+    assert nsub.max() / nsub.min() >= 5             # the weights really are uneven
+
+
 @pytest.mark.parametrize("nparts", [1, 2, 3])
 def test_local_meshes_cover_and_overlap(dfg_gm, nparts):
     gm = dfg_gm
