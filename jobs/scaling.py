@@ -7,6 +7,11 @@
     .venv/bin/python jobs/scaling.py weak cases/dfg_2d2.toml --ranks 1 2 --steps 200 \
         --scale mesh.params.size --scale mesh.params.cylinder_size --scale mesh.params.wake_size
 
+    # strong, from a developed flow (a checkpoint of the same case): the partition is balanced
+    # on the checkpoint's velocity, as every restart is
+    .venv/bin/python jobs/scaling.py strong cases/cylinder_re1000.toml --ranks 1 2 --steps 200 \
+        --restart results/cylinder_re1000/checkpoints/ckpt_00004000.h5
+
     # on a cluster, inside one allocation (see jobs/slurm.sh for single runs)
     .venv/bin/python jobs/scaling.py strong CASE --ranks 1 2 4 8 16 --launcher "srun -n {n}"
 
@@ -74,6 +79,8 @@ def run_one(args, n, out):
     if args.mode == "weak":
         for key in args.scale:
             sets += ["--set", scaled_value(args.case, args.set, key, n ** -0.5)]
+    if args.restart:    # --steps bounds the run, not the case's end time (often the checkpoint's)
+        sets += ["--restart", os.path.abspath(args.restart), "--set", "time.end=1e9"]
     cmd = launcher + [sys.executable, "-m", "pfem2mpi", args.case, "--out", out,
                       "--steps", str(args.steps), "--quiet"] + sets + args.petsc
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
@@ -98,7 +105,11 @@ def main():
     ap.add_argument("--launcher", default="mpirun -n {n}")
     ap.add_argument("--oversubscribe", action="store_true")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--restart", default=None, metavar="CHECKPOINT",
+                    help="strong scaling: every run starts from this checkpoint of the case")
     args, args.petsc = ap.parse_known_args()
+    if args.restart and args.mode == "weak":
+        ap.error("--restart is for strong scaling (weak scaling changes the mesh)")
     if args.mode == "weak" and not args.scale:
         ap.error("weak scaling needs at least one --scale KEY (a mesh size parameter)")
     name = os.path.splitext(os.path.basename(args.case))[0]
@@ -113,6 +124,8 @@ def main():
             if best is None or s["seconds_per_step"] < best["seconds_per_step"]:
                 best = s
         steps = best["steps"] - best.get("first_step", 0)
+        if steps <= 0:
+            sys.exit(f"the run on {n} ranks took no step (its end time already reached?)")
         row = {"ranks": n, "cells": best["cells"], "nodes": best["nodes"],
                "cells_per_rank": best["cells"] / n, "particles": best["particles"],
                "s_per_step": best["seconds_per_step"],

@@ -249,24 +249,29 @@ def boundary_map(gm, nbr, ekey):
 
 
 # ---------------------------------------------------------------------------------- partition
-def cell_work(gm, case):
+def cell_work(gm, case, velocity=None):
     """Expected cost of each cell in a step, as two balance constraints (Nc, 2): the FEM stages
     and the per-particle work (1 per cell: about the same in every cell), and the streamline
-    sub-steps of its particles, which grow as U dt / h (U: the largest initial or boundary speed;
-    on DFG 2D-2 this estimate put 56% of the sub-steps on the cylinder's rank, and 57% were
-    measured).  The stages are separated by exchanges, so each one must be balanced by itself:
-    a single mixed weight left one rank with 35% more sub-steps and the other waiting."""
+    sub-steps of its particles, U dt / (substep_courant h).  U is the cell's speed in `velocity`
+    (nodal, (N, 2): a restart passes its checkpoint's V^n), or else the largest initial or
+    boundary speed everywhere.  The stages are separated by exchanges, so each one must be
+    balanced by itself: a single mixed weight left one rank with 35% more sub-steps and the
+    other waiting.  The uniform estimate is good on DFG 2D-2 (56% of the sub-steps predicted on
+    the cylinder's rank, 57% measured) but not in a developed Re 1000 wake (50% -> 58%)."""
     from .config import evaluate
     p = gm.points[gm.cells]
     h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
                        - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
-    x, y = gm.points.T
-    speeds = [0.0]
-    for e in list(case["initial"]["velocity"]) + [c for bc in case["boundary"].values()
-                                                  for c in bc.get("velocity", [])]:
-        speeds.append(float(np.abs(evaluate(e, x, y, 0.0)).max()))
-    U = max(speeds) or case["forces"]["reference_velocity"]
     pc = case["particles"]
+    if velocity is not None and len(velocity) == len(gm.points):
+        U = np.linalg.norm(np.asarray(velocity)[gm.cells], axis=2).mean(axis=1)
+    else:
+        x, y = gm.points.T
+        speeds = [0.0]
+        for e in list(case["initial"]["velocity"]) + [c for bc in case["boundary"].values()
+                                                      for c in bc.get("velocity", [])]:
+            speeds.append(float(np.abs(evaluate(e, x, y, 0.0)).max()))
+        U = max(speeds) or case["forces"]["reference_velocity"]
     nsub = np.clip(np.ceil(U * case["time"]["dt"] / (pc["substep_courant"] * h)), 1,
                    pc["max_substeps"])
     return np.stack([np.ones(len(h)), nsub], axis=1).astype(np.int64)
@@ -455,9 +460,10 @@ def dmplex_cells(dm, mesh_cell):
     return np.sort(mesh_cell[~ghost]), np.sort(mesh_cell[ghost])
 
 
-def load_mesh(comm, case, with_dmplex=True):
+def load_mesh(comm, case, with_dmplex=True, velocity_from=None):
     """Read (or generate) the case's mesh on rank 0, partition it with METIS, give each rank its
-    Mesh, and hand the same partition to a distributed DMPlex (`mesh.dm`)."""
+    Mesh, and hand the same partition to a distributed DMPlex (`mesh.dm`).  `velocity_from`: a
+    checkpoint whose nodal velocity weights the partition (cell_work)."""
     from .parallel import check_all
 
     def build():
@@ -465,7 +471,16 @@ def load_mesh(comm, case, with_dmplex=True):
         path = mesh_source(case)
         gm = read_gmsh(path, case["mesh"]["size_factor"])
         check_names(gm.names, case, path)
-        part = metis_partition(gm.cells, len(gm.points), comm.size, cell_work(gm, case))
+        velocity = None
+        if velocity_from is not None and comm.size > 1:
+            import h5py
+            try:
+                with h5py.File(velocity_from, "r") as f:
+                    velocity = f["nodes/velocity"][...]
+            except (OSError, KeyError):
+                velocity = None     # checkpoint.check_mesh reports a foreign or broken file
+        part = metis_partition(gm.cells, len(gm.points), comm.size,
+                               cell_work(gm, case, velocity))
         return gm, part, split(gm, comm.size, part)
 
     gm, part, parts = on_root(comm, build) or (None, None, None)

@@ -91,7 +91,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         ck_path, ck_attrs = checkpoint.open_checkpoint(comm, restart, out_dir, case)
     on_root(comm, io.check_writable, out_dir)
     warmup(comm)
-    mesh = load_mesh(comm, case)
+    # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
+    mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None)
     solver = Solver(mesh, case)
     hist = None
     if restart is not None:

@@ -41,13 +41,30 @@ def dfg_gm(mesh_dir):
     return global_mesh(mesh_dir, "dfg", size=0.05)
 
 
+def _silent_exit(r, env):
+    """The unexplained start-up failure seen on this VM (about 1 in 100 runs, more under load):
+    mpirun reports that rank 0 exited with status 1, and nothing else was printed (no traceback,
+    no pfem2mpi message).  Never seen under strace; see the README's Known limitations."""
+    return (r.returncode == 1 and "PFEM2MPI_TEST_HOOK" not in env
+            and "exited with non-zero status" in r.stderr and "Traceback" not in r.stderr
+            and "pfem2mpi" not in r.stderr and "Exit code:    1" in r.stderr)
+
+
 def mpirun(nranks, args, timeout=600, env=None, script=None):
     """Run `python -m pfem2mpi args` (or `python script args`) on nranks MPI ranks; returns the
-    CompletedProcess."""
+    CompletedProcess.  PFEM2MPI_TEST_EXE replaces the Python executable (e.g. a wrapper that runs
+    rank 0 under strace).  A silent start-up failure (_silent_exit) is retried once, with a
+    warning, so that it does not hide what the test checks."""
     e = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
              OMPI_MCA_rmaps_base_oversubscribe="1")
     e.setdefault("PYTHONPATH", ROOT)
     e.update(env or {})
     run = [str(script)] if script else ["-m", "pfem2mpi"]
-    cmd = ["mpirun", "-n", str(nranks), "--oversubscribe", sys.executable] + run + args
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)
+    exe = os.environ.get("PFEM2MPI_TEST_EXE", sys.executable)
+    cmd = ["mpirun", "-n", str(nranks), "--oversubscribe", exe] + run + args
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)
+    if _silent_exit(r, e):
+        import warnings
+        warnings.warn(f"silent exit 1 of rank 0, retried once: {' '.join(cmd)}")
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)
+    return r

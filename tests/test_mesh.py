@@ -1,11 +1,13 @@
 """Mesh reading, METIS partition and the per-rank local meshes with their ghost layer."""
+import os
+
 import numpy as np
 import pytest
 
 from pfem2mpi.mesh import HALO, INTERIOR, hilbert_key, metis_partition, read_gmsh
 from pfem2mpi.parallel import RunError
 
-from conftest import local_meshes
+from conftest import ROOT, local_meshes
 
 
 def test_boundary_names_and_areas(dfg_gm):
@@ -137,3 +139,25 @@ def test_msh_versions_keep_boundary_names(tmp_path, version):
     assert len(b.cells) == len(a.cells) and np.allclose(np.sort(b.points, 0), np.sort(a.points, 0))
     lid = b.bedges[b.btag == b.names.index("lid")]
     assert np.allclose(b.points[lid][..., 1], 1.0)
+
+
+def test_cell_work_follows_a_given_velocity(dfg_gm):
+    # with the nodal velocity of a (checkpointed) flow, the sub-step estimate follows the local
+    # speed: zero velocity in the left half means one sub-step there, U dt / (C h) elsewhere
+    from pfem2mpi.config import load_case
+    from pfem2mpi.mesh import cell_work
+    gm = dfg_gm
+    case = load_case(os.path.join(ROOT, "cases", "dfg_2d2.toml"))
+    V = np.zeros((len(gm.points), 2))
+    V[:, 0] = np.where(gm.points[:, 0] > 1.1, 1.5, 0.0)
+    w = cell_work(gm, case, V)
+    x = gm.points[gm.cells][:, :, 0]
+    left, right = (x < 1.1).all(axis=1), (x > 1.1).all(axis=1)
+    assert np.all(w[left, 1] == 1) and np.all(w[:, 0] == 1)
+    h = np.sqrt(2 * np.abs(np.cross(gm.points[gm.cells[:, 1]] - gm.points[gm.cells[:, 0]],
+                                    gm.points[gm.cells[:, 2]] - gm.points[gm.cells[:, 0]])) / 2)
+    pc = case["particles"]
+    expect = np.clip(np.ceil(1.5 * case["time"]["dt"] / (pc["substep_courant"] * h)), 1, pc["max_substeps"])
+    assert np.array_equal(w[right, 1], expect[right])
+    uniform = cell_work(gm, case)            # no velocity: the largest speed everywhere
+    assert uniform[left, 1].sum() > w[left, 1].sum()
