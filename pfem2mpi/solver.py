@@ -48,8 +48,8 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   lumped C M_L^-1 G acts on all of p instead of on dp).  Measured on DFG 2D-2 at dt 0.005
   (max CFL 3.4): c_D max 3.283, c_L max 1.094, St 0.301 (path: 3.243, 1.060, 0.302); stable on
   the Re 1000 mesh at dt 0.025.
-The matrices of IV and V are constant: assembled and factorised once (MUMPS) per run (dt is
-fixed during a run).
+The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
+MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """
 import time
 from dataclasses import dataclass, field
