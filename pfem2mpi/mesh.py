@@ -10,7 +10,7 @@ Numbering.
   Within each of these groups, cells and nodes are in the order of a Hilbert curve through
   their positions (`hilbert_key`), and so is the PETSc numbering within a rank: neighbours
   are close in memory, which makes the particle kernels (they walk from cell to cell) about
-  1.7 times faster than the file order does.
+  1.8 times faster than the file order does (jobs/bench_streamlines.py).
   Every cell touching an owned node is therefore local, so a rank can assemble its own matrix
   rows completely from local cells.
 """
@@ -257,7 +257,11 @@ def cell_work(gm, case, velocity=None):
     boundary speed everywhere.  The stages are separated by exchanges, so each one must be
     balanced by itself: a single mixed weight left one rank with 35% more sub-steps and the
     other waiting.  The uniform estimate is good on DFG 2D-2 (56% of the sub-steps predicted on
-    the cylinder's rank, 57% measured) but not in a developed Re 1000 wake (50% -> 58%)."""
+    the cylinder's rank, 57% measured); on the Re 1000 case both estimates predict a balance
+    and 54% are measured on the downstream rank (particles that cross the cut finish their
+    sub-steps there), and the velocity-weighted partition is within 0.01% of the uniform one.
+    The velocity weighting is for flows whose developed state is far from the initial one;
+    no measured case here gains from it yet."""
     from .config import evaluate
     p = gm.points[gm.cells]
     h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
