@@ -148,7 +148,7 @@ def boundary_file(out, patches, kinds):
 
 # ----------------------------------------------------------------------------- the case
 def foam_case(case, gm, out, dt, end, ranks):
-    from pfem2mpi.config import evaluate
+    from pfem2mpi.expr import evaluate
     dz = 0.1 * float(np.ptp(gm.points[:, 1]))
     patches = polymesh(gm, dz, out)
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
@@ -291,7 +291,7 @@ def main():
                        - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
     fc = case["forces"]
     # the largest speed in the flow: about 1.5 times the largest boundary speed (DFG: 2.2 / 1.5)
-    from pfem2mpi.config import evaluate
+    from pfem2mpi.expr import evaluate
     ub = max(float(np.abs(evaluate(e, gm.points[:, 0], gm.points[:, 1], 0.0)).max())
              for bc in case["boundary"].values() if "velocity" in bc for e in bc["velocity"])
     dt = a.dt or a.co * 0.5 * float(h.min()) / (1.5 * max(ub, fc["reference_velocity"]))

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from mpi4py import MPI
 
-from .config import evaluate
+from .expr import evaluate, variables
 from .mesh import OPEN, WALL
 from .parallel import RunError
 
@@ -22,10 +22,13 @@ class BoundaryConditions:
     vel_nodes: np.ndarray     # local nodes with Dirichlet velocity
     vel_expr: list            # per entry of vel_nodes: index into exprs
     exprs: list               # [(vx, vy)]
+    vel_names: list           # the boundary name of each entry of exprs
     p_nodes: np.ndarray       # local nodes with Dirichlet pressure
-    p_expr: list              # [(name, expr, nodes)]
+    p_expr: list              # [(expr, selection of p_nodes)]
+    p_names: list             # the boundary name of each entry of p_expr
     edge_kind: np.ndarray     # (ncl, 3) WALL / OPEN for boundary edges (-1 interior)
     pinned: bool              # no pressure boundary: one node's pressure fixed to 0
+    source: str = "the case"  # the case file, for messages
 
     def velocity(self, mesh, t):
         """(len(vel_nodes), 2) Dirichlet velocity at time t."""
@@ -44,6 +47,36 @@ class BoundaryConditions:
             out[sel] = evaluate(expr, x[sel], y[sel], t)
         return out
 
+    @property
+    def time_dependent(self):
+        """Whether any boundary value depends on t (then its finiteness is checked every step)."""
+        texts = [e for pair in self.exprs for e in pair] + [e for e, _ in self.p_expr]
+        return any("t" in variables(e) for e in texts if isinstance(e, str))
+
+    def check_velocity(self, comm, mesh, values, t):
+        """Collective: RunError on every rank if a Dirichlet velocity is not finite."""
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+        first = None
+        if len(bad):
+            i = bad[np.argmin(mesh.node_mid[self.vel_nodes[bad]])]
+            k, c = self.vel_expr[i], int(np.isfinite(values[i, 0]))   # the first bad component
+            first = (int(mesh.node_mid[self.vel_nodes[i]]),
+                     _not_finite(self.source, f"boundary.{self.vel_names[k]}.velocity[{c}]",
+                                 self.exprs[k][c], mesh.points[self.vel_nodes[i]], t))
+        raise_first(comm, first)
+
+    def check_pressure(self, comm, mesh, values, t):
+        """Collective: RunError on every rank if a Dirichlet pressure is not finite."""
+        bad = np.flatnonzero(~np.isfinite(values))
+        first = None
+        if len(bad):
+            i = bad[np.argmin(mesh.node_mid[self.p_nodes[bad]])]
+            k = next(k for k, (_, sel) in enumerate(self.p_expr) if sel[i])
+            first = (int(mesh.node_mid[self.p_nodes[i]]),
+                     _not_finite(self.source, f"boundary.{self.p_names[k]}.pressure",
+                                 self.p_expr[k][0], mesh.points[self.p_nodes[i]], t))
+        raise_first(comm, first)
+
     def vel_dof_mask(self, n_local_nodes):
         mask = np.zeros(2 * n_local_nodes, dtype=bool)
         mask[2 * self.vel_nodes] = mask[2 * self.vel_nodes + 1] = True
@@ -53,6 +86,34 @@ class BoundaryConditions:
         mask = np.zeros(n_local_nodes, dtype=bool)
         mask[self.p_nodes] = True
         return mask
+
+
+def _not_finite(source, key, expr, point, t):
+    at = ", ".join(f"{v:.6g}" for v in point)
+    names = ", ".join("xyz"[:len(point)])
+    return f"{source}: {key} = {expr!r} is not finite at ({names}) = ({at}) at t = {t:g}"
+
+
+def raise_first(comm, first):
+    """Collective: `first` is None or (mesh node id, message) on each rank; if any rank has one,
+    RunError on every rank with the message of the smallest id (the same whatever the ranks)."""
+    got = [f for f in comm.allgather(first) if f is not None]
+    if got:
+        raise RunError(min(got)[1])
+
+
+def require_finite(comm, values, points, ids, source, key, exprs, t):
+    """Collective: RunError on every rank if a row of values (n, c) is not finite; the message
+    names the expression exprs[c] of the first bad component at the point of smallest id."""
+    values = values.reshape(len(values), -1)
+    bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+    first = None
+    if len(bad):
+        i = bad[np.argmin(ids[bad])]
+        c = int(np.flatnonzero(~np.isfinite(values[i]))[0])
+        first = (int(ids[i]), _not_finite(source, f"{key}[{c}]" if len(exprs) > 1 else key,
+                                          exprs[c], points[i], t))
+    raise_first(comm, first)
 
 
 def check_names(names, case, where="the mesh"):
@@ -77,14 +138,15 @@ def setup(mesh, case):
 
     nl = len(mesh.points)
     which = np.full(nl, -1, dtype=np.int64)
-    exprs = []
+    exprs, vel_names = [], []
     for name, bc in given.items():
         if "velocity" in bc:
             exprs.append(tuple(bc["velocity"]))
+            vel_names.append(name)
             which[mesh.boundary_nodes(name)] = len(exprs) - 1
     vel_nodes = np.flatnonzero(which >= 0)
 
-    p_nodes_all, p_expr = [], []
+    p_nodes_all, p_expr, p_names = [], [], []
     for name, bc in given.items():
         if "pressure" in bc:
             p_nodes_all.append(mesh.boundary_nodes(name))
@@ -92,6 +154,7 @@ def setup(mesh, case):
     for name, bc in given.items():
         if "pressure" in bc:
             p_expr.append((bc["pressure"], np.isin(p_nodes, mesh.boundary_nodes(name))))
+            p_names.append(name)
 
     # with no pressure boundary anywhere the pressure is fixed at mesh (file) node 0, whatever
     # the rank count (every local copy of it)
@@ -101,10 +164,16 @@ def setup(mesh, case):
         zero = np.flatnonzero(mesh.node_mid == 0)
         p_nodes = zero.astype(np.int64)
         p_expr = [(0.0, np.ones(len(zero), dtype=bool))]
+        p_names = ["(pinned node)"]
 
     kind = np.full(mesh.edge_bnd.shape, -1, dtype=np.int64)
     for b, name in enumerate(names):
         sel = mesh.edge_bnd == b
         kind[sel] = OPEN if "velocity" not in given[name] else WALL
-    return BoundaryConditions(vel_nodes, which[vel_nodes], exprs, p_nodes, p_expr, kind, pinned)
+    bc = BoundaryConditions(vel_nodes, which[vel_nodes], exprs, vel_names, p_nodes, p_expr, p_names,
+                            kind, pinned, case.get("source", "the case"))
+    # every boundary value at t = 0 (those that depend on t are checked again every step)
+    bc.check_velocity(mesh.comm, mesh, bc.velocity(mesh, 0.0), 0.0)
+    bc.check_pressure(mesh.comm, mesh, bc.pressure(mesh, 0.0), 0.0)
+    return bc
 

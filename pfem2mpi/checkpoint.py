@@ -32,7 +32,7 @@ from .parallel import block, block_rank, check_all, exchange, fetch, on_root, re
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
 NAME = re.compile(r"ckpt_(\d+)\.h5$")
 # what a restart may change; every other key of the case must equal the checkpoint's
-MAY_CHANGE = {"name", "time.end", "time.max_steps", "time.dt", "time.max_cfl",
+MAY_CHANGE = {"name", "source", "time.end", "time.max_steps", "time.dt", "time.max_cfl",
               "forces.average_from", "forces.smooth_time"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
 

@@ -9,7 +9,7 @@ import math
 import os
 import tomllib
 
-import numpy as np
+from .expr import ExpressionError, allowed, parse
 
 
 class CaseError(ValueError):
@@ -25,6 +25,7 @@ SCHEMA = {
         "generator": (str, None),   # or a built-in generator (pfem2mpi.geometry)
         "params": (dict, {}),       # its parameters
         "size_factor": (float, 1.0),  # gmsh Mesh.MeshSizeFactor for .geo files
+        "max_cells": (int, 5_000_000),  # refuse to generate a mesh estimated above this
     },
     "fluid": {
         "density": (float, REQUIRED),
@@ -81,8 +82,6 @@ SCHEMA = {
 # above about this max CFL, solver.pressure_gradient = "path" grows grid-scale waves (solver.py)
 PATH_CFL = 5.0
 BOUNDARY_KEYS = {"velocity": list, "pressure": (float, str)}
-EXPR_NAMES = {"x", "y", "t", "pi", "sin", "cos", "tan", "exp", "sqrt", "tanh", "abs", "minimum",
-              "maximum", "where", "log"}
 
 
 def parse_override(text):
@@ -97,6 +96,13 @@ def parse_override(text):
     return key.strip().split("."), value
 
 
+# keys that exclude others: a --set of the key removes them from the case file's values
+# (`--set mesh.file=my.msh` on a case with a generator uses the file, and drops the
+# generator's parameters)
+REPLACES = {("mesh", "file"): [("mesh", "generator"), ("mesh", "params")],
+            ("mesh", "generator"): [("mesh", "file")]}
+
+
 def apply_overrides(raw, overrides):
     for path, value in overrides:
         node = raw
@@ -104,6 +110,10 @@ def apply_overrides(raw, overrides):
             node = node.setdefault(k, {})
             if not isinstance(node, dict):
                 raise CaseError(f"--set {'.'.join(path)}: {k} is not a section")
+        for other in REPLACES.get(tuple(path), []):
+            sec = raw.get(other[0])
+            if isinstance(sec, dict):
+                sec.pop(other[1], None)
         node[path[-1]] = value
     return raw
 
@@ -119,32 +129,18 @@ def _typed(value, typ, where):
 
 
 def check_expression(expr, where):
-    """Parse a velocity/pressure expression in x, y, t; raise CaseError if it does not parse."""
+    """A number, or an expression of the documented forms (pfem2mpi.expr); raise CaseError
+    naming the key, the value and the offending token otherwise."""
     if isinstance(expr, (int, float)) and not isinstance(expr, bool):
+        if not math.isfinite(expr):
+            raise CaseError(f"{where} = {expr!r}: expected a finite number")
         return
     if not isinstance(expr, str):
         raise CaseError(f"{where} = {expr!r}: expected a number or an expression in x, y, t")
     try:
-        code = compile(expr, where, "eval")
-    except SyntaxError as e:
-        raise CaseError(f"{where} = {expr!r}: does not parse ({e.msg})") from None
-    unknown = set(code.co_names) - EXPR_NAMES
-    if unknown:
-        raise CaseError(f"{where} = {expr!r}: unknown name(s) {sorted(unknown)}; "
-                        f"allowed: {sorted(EXPR_NAMES)}")
-
-
-_NS = {"pi": math.pi, "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "sqrt": np.sqrt,
-       "tanh": np.tanh, "abs": np.abs, "minimum": np.minimum, "maximum": np.maximum,
-       "where": np.where, "log": np.log}
-
-
-def evaluate(expr, x, y, t):
-    """Evaluate a number or expression on arrays x, y at time t (broadcast to x's shape)."""
-    if isinstance(expr, (int, float)):
-        return np.full(np.shape(x), float(expr))
-    val = eval(compile(expr, "<expr>", "eval"), {"__builtins__": {}}, dict(_NS, x=x, y=y, t=t))
-    return np.broadcast_to(np.asarray(val, dtype=float), np.shape(x)).copy()
+        parse(expr)
+    except ExpressionError as e:
+        raise CaseError(f"{where} = {expr!r}: {e}; allowed: {allowed()}") from None
 
 
 def validate(raw, source="<case>"):
@@ -222,6 +218,8 @@ def validate(raw, source="<case>"):
         if not 0 < case["solver"][k] <= 1:
             raise CaseError(f"{source}: solver.{k} = {case['solver'][k]}: must be in (0, 1]")
     m = case["mesh"]
+    if not m["max_cells"] > 0:
+        raise CaseError(f"{source}: mesh.max_cells = {m['max_cells']}: must be positive")
     if (m["file"] is None) == (m["generator"] is None):
         raise CaseError(f"{source}: [mesh] needs exactly one of 'file' or 'generator'")
     iv = case["initial"]["velocity"]
@@ -281,6 +279,7 @@ def load_case(path, overrides=()):
         raise CaseError(f"{path}: cannot be read: {e.strerror or e}") from None
     raw = apply_overrides(raw, [parse_override(o) for o in overrides])
     case = validate(raw, path)
+    case["source"] = path       # for messages; never compared at a restart, not written back
     if case["mesh"]["file"] is not None:
         mf = os.path.abspath(os.path.join(os.path.dirname(path), case["mesh"]["file"]))
         if not os.path.isfile(mf):
@@ -308,7 +307,7 @@ def to_toml(case):
 
     lines = [f"name = {val(case['name'])}", ""]
     for sec, body in case.items():
-        if sec in ("name", "boundary"):
+        if sec in ("name", "boundary", "source"):
             continue
         lines.append(f"[{sec}]")
         lines += [f"{k} = {val(v)}" for k, v in body.items() if v is not None]

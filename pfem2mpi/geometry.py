@@ -124,7 +124,7 @@ def _box(xmin, xmax, ymin, ymax, size_in, size_out, thickness):
     return box
 
 
-def _mesh_and_write(surface, groups, fields, path):
+def _mesh_and_write(surface, groups, fields, path, max_cells=None):
     """Name the physical groups (groups: name -> curve tags, plus `surface`
     as "fluid"), mesh with the minimum of `fields` as the only size source,
     and write `path` atomically as msh 4.1 ASCII."""
@@ -146,7 +146,7 @@ def _mesh_and_write(surface, groups, fields, path):
             ("General.NumThreads", 1), ("Mesh.SaveAll", 0),
             ("Mesh.MshFileVersion", 4.1), ("Mesh.Binary", 0)]:
         gmsh.option.setNumber(key, value)
-    model.mesh.generate(2)
+    generate_2d(max_cells, "the generated mesh")
 
     # gmsh picks the format from the extension, so the temporary name must
     # end in ".msh" (a bare "path.tmp" is rejected: "Unknown output file format")
@@ -155,11 +155,58 @@ def _mesh_and_write(surface, groups, fields, path):
     os.replace(tmp, path)
 
 
+class TooLarge(ValueError):
+    """The mesh asked for would have more triangles than mesh.max_cells."""
+
+
+def estimate_triangles(size_factor=1.0, target=2000):
+    """Triangles the current model's 2D mesh would have, estimated without making it: the
+    model is meshed with all sizes scaled by F = 2^16, 2^15, ... (Mesh.MeshSizeFactor) until a
+    mesh has `target` triangles, and the count scales as F^2 (within 3% of the real count on
+    every generator here, in 0.02-0.3 s).  Returns (estimate, whether the real mesh is in place,
+    i.e. F reached 1)."""
+    model = gmsh.model
+    F = 2.0 ** 16
+    while True:
+        gmsh.option.setNumber("Mesh.MeshSizeFactor", F * size_factor)
+        model.mesh.generate(2)
+        n = sum(len(t) for t in model.mesh.getElements(2)[1])
+        if n >= target or F <= 1.0:
+            break
+        model.mesh.clear()
+        F /= 2.0
+    if F > 1.0:
+        model.mesh.clear()
+    gmsh.option.setNumber("Mesh.MeshSizeFactor", size_factor)
+    return n * F * F, F <= 1.0
+
+
+def generate_2d(max_cells, what, size_factor=1.0):
+    """Mesh the current model in 2D, refusing (TooLarge) one estimated above max_cells
+    triangles; says so when a large one is on its way (rank 0 alone meshes)."""
+    import time
+    estimate, done = estimate_triangles(size_factor)
+    if max_cells is not None and estimate > max_cells:
+        raise TooLarge(f"{what}: the mesh would have about {estimate:.3g} triangles, more than "
+                       f"mesh.max_cells = {max_cells}: check the sizes (or raise mesh.max_cells)")
+    if done:
+        return
+    t0 = time.perf_counter()
+    if estimate > LARGE:
+        print(f"pfem2mpi: gmsh is meshing about {estimate:.3g} triangles ({what})", flush=True)
+    gmsh.model.mesh.generate(2)
+    if estimate > LARGE:
+        print(f"pfem2mpi: gmsh made the mesh in {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+LARGE = 200_000     # triangles: about 5 s of gmsh on one core; announced
+
+
 # --------------------------------------------------------------------------
 # generators
 
 
-def dfg(params, path):
+def dfg(params, path, max_cells=None):
     """Schafer-Turek DFG benchmark: channel [0,2.2]x[0,0.41] minus the
     cylinder of radius 0.05 centred at (0.2,0.2).
 
@@ -182,10 +229,10 @@ def dfg(params, path):
                   "walls": [sides["bottom"], sides["top"]], "cylinder": [cylinder]}
         fields = [_distance_threshold([cylinder], cylinder_size, size, 0.1, 0.3),
                   _box(0.1, 1.0, 0.1, 0.3, wake_size, size, 0.1)]
-        _mesh_and_write(surface, groups, fields, path)
+        _mesh_and_write(surface, groups, fields, path, max_cells)
 
 
-def cavity(params, path):
+def cavity(params, path, max_cells=None):
     """Lid-driven cavity: unit square [0,1]^2.
 
     Names: "lid" (y=1), "walls" (x=0, x=1, y=0).
@@ -201,10 +248,10 @@ def cavity(params, path):
         groups = {"lid": [sides["top"]],
                   "walls": [sides["left"], sides["bottom"], sides["right"]]}
         fields = [_distance_threshold(list(sides.values()), wall_size, size, 0.0, 0.2)]
-        _mesh_and_write(surface, groups, fields, path)
+        _mesh_and_write(surface, groups, fields, path, max_cells)
 
 
-def cylinder_box(params, path):
+def cylinder_box(params, path, max_cells=None):
     """Flow past a cylinder at Re=1000 (the PFEM-2 paper's case): box
     [-upstream, downstream] x [-half_width, half_width] minus the cylinder of
     diameter 1 centred at the origin (the paper: 5, 15, 5).
@@ -233,7 +280,7 @@ def cylinder_box(params, path):
                   "sides": [sides["bottom"], sides["top"]], "cylinder": [cylinder]}
         fields = [_distance_threshold([cylinder], p["cylinder_size"], p["size"], 0.1, 2.0),
                   _box(0.5, 10.0, -2.0, 2.0, p["wake_size"], p["size"], 2.0)]
-        _mesh_and_write(surface, groups, fields, path)
+        _mesh_and_write(surface, groups, fields, path, max_cells)
 
 
 def _naca0012_points(n, alpha_deg):
@@ -258,7 +305,7 @@ def _naca0012_points(n, alpha_deg):
     return upper, lower
 
 
-def naca0012(params, path):
+def naca0012(params, path, max_cells=None):
     """NACA 0012 airfoil (chord 1, leading edge at the origin, angle of
     attack alpha_deg nose up) in the box [-5,10]x[-5,5].
 
@@ -283,7 +330,7 @@ def naca0012(params, path):
                   "sides": [sides["bottom"], sides["top"]], "airfoil": airfoil}
         fields = [_distance_threshold(airfoil, p["airfoil_size"], p["size"], 0.36, 3.0),
                   _box(0.0, 4.0, -0.5, 0.5, p["wake_size"], p["size"], 1.0)]
-        _mesh_and_write(surface, groups, fields, path)
+        _mesh_and_write(surface, groups, fields, path, max_cells)
 
 
 # --------------------------------------------------------------------------
@@ -297,8 +344,13 @@ GENERATORS = {
 }
 
 
-def generate(kind, params, path):
-    """Write the mesh `kind` (a key of GENERATORS) with `params` to `path`."""
+def generate(kind, params, path, max_cells=None):
+    """Write the mesh `kind` (a key of GENERATORS) with `params` to `path`; TooLarge if it would
+    have more than max_cells triangles."""
     if kind not in GENERATORS:
         raise ValueError(f"unknown mesh kind {kind!r}; valid kinds: {', '.join(GENERATORS)}")
-    GENERATORS[kind](params, path)
+    try:
+        GENERATORS[kind](params, path, max_cells)
+    except TooLarge as e:
+        raise TooLarge(f"mesh.generator = {kind!r} with mesh.params = {params}: "
+                       + str(e).removeprefix("the generated mesh: ")) from None

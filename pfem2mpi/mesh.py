@@ -80,8 +80,9 @@ class Mesh:
 
 
 # ----------------------------------------------------------------------------------- reading
-def read_gmsh(path, size_factor=1.0):
-    """Read a gmsh .msh (2.2 or 4.1) or .geo file with the gmsh API; returns a GlobalMesh."""
+def read_gmsh(path, size_factor=1.0, max_cells=None):
+    """Read a gmsh .msh (2.2 or 4.1) or .geo file with the gmsh API; returns a GlobalMesh.  A
+    .geo file is meshed here, refused if it would have more than max_cells triangles."""
     import gmsh
 
     if not os.path.isfile(path):
@@ -102,8 +103,11 @@ def read_gmsh(path, size_factor=1.0):
         except Exception as e:
             raise RunError(f"mesh file {path!r} cannot be read by gmsh: {e}") from None
         if path.endswith(".geo"):
-            gmsh.option.setNumber("Mesh.MeshSizeFactor", size_factor)
-            gmsh.model.mesh.generate(2)
+            from .geometry import TooLarge, generate_2d
+            try:
+                generate_2d(max_cells, f"mesh.file = {path!r}", size_factor)
+            except TooLarge as e:
+                raise RunError(str(e)) from None
         tags, coords, _ = gmsh.model.mesh.getNodes()
         if len(tags) == 0:
             raise RunError(f"mesh file {path!r} holds no nodes")
@@ -120,6 +124,9 @@ def read_gmsh(path, size_factor=1.0):
         if not tri:
             raise RunError(f"mesh {path!r} holds no triangles")
         cells = index[np.concatenate(tri).astype(np.int64)]
+        if max_cells is not None and len(cells) > max_cells:
+            raise RunError(f"mesh {path!r} has {len(cells)} triangles, more than mesh.max_cells = "
+                           f"{max_cells} (raise mesh.max_cells to run it)")
 
         names, bedges, btag = [], [], []
         for dim, ptag in gmsh.model.getPhysicalGroups(dim=1):
@@ -207,7 +214,10 @@ def mesh_source(case, cache_dir=None):
     os.makedirs(cache_dir, exist_ok=True)
     path = os.path.join(cache_dir, f"{m['generator']}-{key}.msh")
     if not os.path.isfile(path):
-        geometry.generate(m["generator"], dict(m["params"]), path)
+        try:
+            geometry.generate(m["generator"], dict(m["params"]), path, m["max_cells"])
+        except ValueError as e:      # unknown or bad parameters, or too large a mesh
+            raise RunError(f"{case.get('source', 'the case')}: {e}") from None
     return path
 
 
@@ -262,7 +272,7 @@ def cell_work(gm, case, velocity=None):
     sub-steps there), and the velocity-weighted partition is within 0.01% of the uniform one.
     The velocity weighting is for flows whose developed state is far from the initial one;
     no measured case here gains from it yet."""
-    from .config import evaluate
+    from .expr import evaluate
     p = gm.points[gm.cells]
     h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
                        - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
@@ -274,7 +284,8 @@ def cell_work(gm, case, velocity=None):
         speeds = [0.0]
         for e in list(case["initial"]["velocity"]) + [c for bc in case["boundary"].values()
                                                       for c in bc.get("velocity", [])]:
-            speeds.append(float(np.abs(evaluate(e, x, y, 0.0)).max()))
+            v = np.abs(evaluate(e, x, y, 0.0))      # (a boundary formula off its boundary
+            speeds.append(float(v[np.isfinite(v)].max(initial=0.0)))   # may be inf: skipped)
         U = max(speeds) or case["forces"]["reference_velocity"]
     nsub = np.clip(np.ceil(U * case["time"]["dt"] / (pc["substep_courant"] * h)), 1,
                    pc["max_substeps"])
@@ -473,7 +484,7 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None):
     def build():
         from .boundary import check_names
         path = mesh_source(case)
-        gm = read_gmsh(path, case["mesh"]["size_factor"])
+        gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"])
         check_names(gm.names, case, path)
         velocity = None
         if velocity_from is not None and comm.size > 1:

@@ -5,15 +5,18 @@ Everything happens on rank 0; the verdict is broadcast, so under mpirun all rank
 """
 import numpy as np
 
-from .boundary import check_names
-from .config import PATH_CFL, evaluate
+from mpi4py.MPI import COMM_SELF
+
+from .boundary import check_names, require_finite
+from .config import PATH_CFL
+from .expr import evaluate
 from .mesh import cell_work, metis_partition, mesh_source, neighbours, read_gmsh
 
 
 def describe(case, ranks):
     """Rank 0: the report (text); raises RunError / CaseError on a problem."""
     path = mesh_source(case)
-    gm = read_gmsh(path, case["mesh"]["size_factor"])
+    gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"])
     check_names(gm.names, case, path)
     nbr, _ = neighbours(gm.cells, len(gm.points))
     N, Nc = len(gm.points), len(gm.cells)
@@ -27,6 +30,7 @@ def describe(case, ranks):
            f"bounding box {gm.points.min(0).round(6).tolist()} - {gm.points.max(0).round(6).tolist()}"]
 
     out.append("boundaries:")
+    src = case.get("source", "the case")
     x, y = gm.points.T
     t_samples = np.linspace(0.0, case["time"]["end"], 21)
     u_bnd = 0.0
@@ -36,11 +40,20 @@ def describe(case, ranks):
         bc = case["boundary"][name]
         if "velocity" in bc:
             ex, ey = bc["velocity"]
-            sp = max(float(np.hypot(evaluate(ex, x[nodes], y[nodes], t),
-                                    evaluate(ey, x[nodes], y[nodes], t)).max()) for t in t_samples)
+            sp = 0.0
+            for t in t_samples:
+                v = np.stack([evaluate(ex, x[nodes], y[nodes], t),
+                              evaluate(ey, x[nodes], y[nodes], t)], axis=1)
+                require_finite(COMM_SELF, v, gm.points[nodes], nodes, src,
+                               f"boundary.{name}.velocity", (ex, ey), t)
+                sp = max(sp, float(np.hypot(*v.T).max()))
             u_bnd = max(u_bnd, sp)
             what = f"velocity {bc['velocity']} (max speed {sp:.4g} over t in [0, end])  particles held inside"
         else:
+            for t in t_samples:
+                require_finite(COMM_SELF, evaluate(bc["pressure"], x[nodes], y[nodes], t),
+                               gm.points[nodes], nodes, src, f"boundary.{name}.pressure",
+                               (bc["pressure"],), t)
             what = f"pressure {bc['pressure']!r}  open: particles leave here"
         out.append(f"  {name:14s} {len(edges):6d} edges {len(nodes):6d} nodes  {what}")
     if not any("pressure" in case["boundary"][n] for n in gm.names):
@@ -49,7 +62,10 @@ def describe(case, ranks):
     f = case["fluid"]
     nu = f["viscosity"] / f["density"]
     ex, ey = case["initial"]["velocity"]
-    u0 = float(np.hypot(evaluate(ex, x, y, 0.0), evaluate(ey, x, y, 0.0)).max())
+    v0 = np.stack([evaluate(ex, x, y, 0.0), evaluate(ey, x, y, 0.0)], axis=1)
+    require_finite(COMM_SELF, v0, gm.points, np.arange(len(gm.points)), src, "initial.velocity",
+                   (ex, ey), 0.0)
+    u0 = float(np.hypot(*v0.T).max())
     fc = case["forces"]
     U = max(u0, u_bnd, fc["reference_velocity"] if fc["boundaries"] else 0.0)
     t = case["time"]

@@ -59,8 +59,8 @@ from mpi4py import MPI
 from petsc4py import PETSc
 
 from . import fem, particles as P
-from .boundary import setup as setup_bc
-from .config import evaluate
+from .boundary import require_finite, setup as setup_bc
+from .expr import evaluate
 from .migration import Migrator
 from .parallel import RunError, ghost_vec, update_ghosts
 from .projection import NMOM, project
@@ -229,6 +229,7 @@ class Solver:
         eps = case["solver"]["pressure_offcentring"]
         self.w_departure, self.w_arrival = 0.5 - eps, 0.5 + eps
         self.bc = setup_bc(mesh, case)
+        self.bc_unsteady = self.bc.time_dependent
         self.dt = case["time"]["dt"]
         self.ops = build_operators(mesh, self.bc, case, self.dt)
         self.migrator = Migrator(mesh)
@@ -271,6 +272,8 @@ class Solver:
         x, y = mesh.points.T
         V.a[:, 0] = evaluate(ex, x, y, 0.0)
         V.a[:, 1] = evaluate(ey, x, y, 0.0)
+        require_finite(self.comm, V.a, mesh.points, mesh.node_mid,
+                       self.case.get("source", "the case"), "initial.velocity", (ex, ey), 0.0)
         V.a[self.bc.vel_nodes] = self.bc.velocity(mesh, 0.0)
         p.a[self.bc.p_nodes, 0] = self.bc.pressure(mesh, 0.0)
         parts = P.initial_particles(mesh, self.pc["initial_per_subelement"], V.a)
@@ -285,6 +288,8 @@ class Solver:
         t1 = s.t + dt
         VD0 = bc.velocity(mesh, s.t)
         VD1 = bc.velocity(mesh, t1)
+        if self.bc_unsteady:        # values at t = 0 were checked in setup_bc
+            bc.check_velocity(self.comm, mesh, VD1, t1)
 
         with T("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
@@ -373,6 +378,8 @@ class Solver:
             fixp = self.dp
             fixp.a[:] = 0.0
             pD1 = bc.pressure(mesh, t1)
+            if self.bc_unsteady:
+                bc.check_pressure(self.comm, mesh, pD1, t1)
             fixp.a[bc.p_nodes, 0] = pD1 - s.p.a[bc.p_nodes, 0]
             ops.C.mult(self.Vt.vec, self.rhs_p)
             self.rhs_p.scale(-rho)

@@ -4,7 +4,8 @@ import os
 import numpy as np
 import pytest
 
-from pfem2mpi.config import CaseError, evaluate, load_case, to_toml
+from pfem2mpi.config import CaseError, load_case, to_toml
+from pfem2mpi.expr import evaluate
 
 CASES = os.path.join(os.path.dirname(os.path.dirname(__file__)), "cases")
 

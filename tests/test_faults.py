@@ -74,7 +74,20 @@ BAD = {
                                   None, [], "boundary.lid.velocity[0] = '1 +* x': does not parse"),
     "expression with unknown name": (
         edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['U * y', 0]"), None, [],
-        "unknown name(s) ['U']"),
+        "boundary.lid.velocity[0] = 'U * y': unknown name 'U'"),
+    "non-finite boundary value": (edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['x/0', 0]"),
+                                  None, [], "boundary.lid.velocity[0] = 'x/0' is not finite at "
+                                  "(x, y) = (0.9, 1) at t = 0"),
+    "non-finite boundary value later": (
+        edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = [0, '1/(t - 0.02)']"), None, [],
+        "boundary.lid.velocity[1] = '1/(t - 0.02)' is not finite at (x, y) = ("),
+    "non-finite initial value": (CAVITY + "\n[initial]\nvelocity = ['log(x - x)', 0]\n", None, [],
+                                 "initial.velocity[0] = 'log(x - x)' is not finite at (x, y) = ("),
+    "oversized mesh": (CAVITY, None, ["--set", "mesh.params.size=1e-5",
+                                      "--set", "mesh.params.wall_size=1e-5"],
+                       "triangles, more than mesh.max_cells = 5000000: check the sizes"),
+    "mesh above max_cells": (CAVITY, None, ["--set", "mesh.max_cells=100"],
+                             "mesh.max_cells = 100"),
     "particles min > max": (CAVITY + "\n[particles]\nmin_per_subelement = 3\nmax_per_subelement = 2\n",
                             None, [], "min_per_subelement = 3"),
     "zero particles": (CAVITY + "\n[particles]\nmin_per_subelement = 0\n", None, [],
@@ -82,6 +95,22 @@ BAD = {
     "output folder not writable": (CAVITY, None, ["--out", "<file>/sub"], "cannot be written"),
     "mistyped option": (CAVITY, None, ["--stesp", "3"], "unrecognised option(s) --stesp"),
 }
+
+
+# attempts to run code from a case file (every one must be refused before anything runs)
+ESCAPES = {
+    "comprehension": "[ q.__class__.__base__.__subclasses__() for q in [()]][0]*0 + 1",
+    "attribute": "x.__class__",
+    "dunder name": "__builtins__",
+    "import": "__import__('os').system('touch ESCAPED')",
+    "call of a name not listed": "open('ESCAPED', 'w')",
+    "lambda": "(lambda: 1)()",
+    "comprehension call": "sum([1 for _ in 'ab'])",
+    "keyword": "where(x < 1, 1, y=0)",
+}
+for _name, _text in ESCAPES.items():
+    BAD[f"escape: {_name}"] = (edit(CAVITY, "velocity = [1.0, 0.0]", f"velocity = ['''{_text}''', 0]"),
+                               None, [], f"boundary.lid.velocity[0] = {_text!r}: ")
 
 
 def prepare(tmp_path, what):
@@ -116,6 +145,8 @@ def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
     assert r.stderr.count("error:") == 1, r.stderr[-2000:]      # one message, from rank 0
     assert elapsed < BOUND
     assert not os.path.exists(tmp_path / "out" / "forces.png")
+    assert not os.path.exists(os.path.join(os.path.dirname(os.path.dirname(__file__)), "ESCAPED"))
+    assert "Traceback" not in r.stderr
 
 
 @pytest.mark.parametrize("what", ["inverted element", "zero dt", "boundary not in mesh"])
