@@ -16,7 +16,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from pfem2mpi.io import probe  # noqa: E402
+from pfem2mpi.io import probe, read_fields  # noqa: E402
 
 DATA = os.path.join(ROOT, "tests", "data", "ghia1982.csv")
 
@@ -49,7 +49,7 @@ def main():
         # os.environ, not the inherited environment: importing pfem2mpi made this process an MPI
         # singleton, and an mpirun started with its environment exits 1 without a word
         subprocess.run(cmd, check=True, env=dict(os.environ))
-        f = dict(np.load(os.path.join(out, "fields.npz")))
+        f = read_fields(out)
         s = json.load(open(os.path.join(out, "summary.json")))
         u, v = ghia(re)
         pu, _ = probe(f, np.stack([np.full(len(u), 0.5), u[:, 0]], 1))

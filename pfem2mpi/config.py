@@ -277,11 +277,14 @@ def load_case(path, overrides=()):
         raise CaseError(f"{path}: cannot be read: not UTF-8 text ({e.reason} at byte {e.start})") from None
     except OSError as e:
         raise CaseError(f"{path}: cannot be read: {e.strerror or e}") from None
-    raw = apply_overrides(raw, [parse_override(o) for o in overrides])
+    overrides = [parse_override(o) for o in overrides]
+    raw = apply_overrides(raw, overrides)
     case = validate(raw, path)
     case["source"] = path       # for messages; never compared at a restart, not written back
     if case["mesh"]["file"] is not None:
-        mf = os.path.abspath(os.path.join(os.path.dirname(path), case["mesh"]["file"]))
+        # relative to the case file, or to the working directory when given with --set
+        base = "." if ["mesh", "file"] in [k for k, _ in overrides] else os.path.dirname(path)
+        mf = os.path.abspath(os.path.join(base, case["mesh"]["file"]))
         if not os.path.isfile(mf):
             raise CaseError(f"{path}: mesh.file = {case['mesh']['file']!r}: {mf} does not exist")
         if not os.access(mf, os.R_OK):

@@ -1,4 +1,5 @@
-"""The run directory: resolved case, force histories (CSV), summary.json and a force plot.
+"""The run directory: resolved case, force histories (CSV), summary.json and a force plot; reading
+back the final fields (fields.h5, written by all ranks in xdmf.py).
 
 Only rank 0 writes.  Files are written to a temporary name and renamed, and the force CSVs are
 flushed every step, so an interrupted run leaves complete files behind.
@@ -118,13 +119,21 @@ def plot_forces(out_dir, logs):
     plt.close(fig)
 
 
-def write_fields(out_dir, points, cells, velocity, pressure, t, step):
-    """fields.npz: the final nodal fields in the mesh (file) numbering."""
-    import numpy as np
-    path = os.path.join(out_dir, "fields.npz")
-    np.savez(path + ".tmp.npz", points=points, cells=cells, velocity=velocity, pressure=pressure,
-             time=t, step=step)
-    os.replace(path + ".tmp.npz", path)
+def read_fields(run_dir, step=None):
+    """The nodal fields of one output of a run's fields.h5 (the last one, i.e. the final fields,
+    by default) in the mesh (file) numbering: dict of points (N, 2), cells (Nc, 3),
+    velocity (N, 2), pressure (N,), vorticity (N,), time, step.  Serial: any one process."""
+    import h5py
+    with h5py.File(os.path.join(run_dir, "fields.h5"), "r") as f:
+        steps = sorted(int(g[5:]) for g in f if g.startswith("step_"))
+        if not steps:
+            raise ValueError(f"{run_dir}/fields.h5 holds no fields")
+        step = steps[-1] if step is None else step
+        g = f[f"step_{step:08d}"]
+        return {"points": f["mesh/points"][...], "cells": f["mesh/cells"][...],
+                "velocity": g["velocity"][:, :2], "pressure": g["pressure"][...],
+                "vorticity": g["vorticity"][...], "time": float(g.attrs["time"]),
+                "step": int(g.attrs["step"])}
 
 
 def probe(fields, xy):

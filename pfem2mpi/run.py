@@ -94,6 +94,18 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
     mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None)
     solver = Solver(mesh, case)
+    try:
+        return march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
+                     ck_path if restart is not None else None,
+                     ck_attrs if restart is not None else None, max_wall_time)
+    finally:
+        solver.ops.destroy()
+
+
+def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,
+          max_wall_time):
+    """The initial (or restored) state, the run directory's logs, the time loop and the
+    summary."""
     hist = None
     if restart is not None:
         on_root(comm, checkpoint.check_mesh, ck_path, ck_attrs, mesh)
@@ -133,12 +145,11 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         nsteps = min(nsteps, s.step + max_steps)
     ck = case["checkpoint"]
     out_every = case["output"]["every"]
-    series = None
-    if out_every:
-        series = xdmf.FieldSeries(comm, out_dir, mesh, case["output"]["particles"],
-                                  restart_step=s.step if restart is not None else None)
-        if restart is None:
-            series.write(s)
+    # fields.h5/.xdmf: every output.every steps, and the final fields in any case
+    series = xdmf.FieldSeries(comm, out_dir, mesh, case["output"]["particles"],
+                              restart_step=s.step if restart is not None else None)
+    if out_every and restart is None:
+        series.write(s)
     hook = test_hook()
     stopper = Stopper(comm, wall0, max_wall_time)
     # a restart does not write again the checkpoint it started from (but one into another
@@ -203,7 +214,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
                                    for b, h in history.items())
                 say(f"step {s.step:6d}  t {s.t:9.4f}  CFL max {cmax:5.2f} mean {cmean:5.3f}  "
                     f"particles {alive}  {el / (s.step - first_step):6.3f} s/step  {forces}")
-            if series is not None and s.step % out_every == 0:
+            if out_every and s.step % out_every == 0:
                 with solver.timer("output"):
                     series.write(s)
             if hook and hook[0] == "signal" and hook[1] == s.step and comm.rank == hook[2]:
@@ -219,7 +230,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
                 break
         if ck["at_end"] and ck_last != s.step:
             save()
-        if series is not None and s.step % out_every != 0:
+        if not out_every or s.step % out_every != 0:
             with solver.timer("output"):
                 series.write(s)
     finally:
@@ -265,30 +276,12 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     summary["substeps_per_second_per_core"] = (   # this run's sub-steps over this run's seconds
         comm.allreduce(c.substeps - substeps0, op=MPI.SUM)
         / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
-    gather_fields(comm, mesh, s, out_dir)
     if comm.rank == 0:
         io.write_summary(out_dir, summary)
         if case["output"]["plot"] and bodies:
             io.plot_forces(out_dir, {b: logs[f"forces_{b}"] for b in bodies})
     say(report(summary))
     return summary
-
-
-def gather_fields(comm, mesh, s, out_dir):
-    """Collect the owned nodal fields on rank 0 in mesh numbering and write fields.npz."""
-    n, nc = mesh.n_own_nodes, mesh.n_own_cells
-    nodes = comm.gather((mesh.node_mid[:n], mesh.points[:n], s.V.own.copy(), s.p.own[:, 0].copy()),
-                        root=0)
-    cells = comm.gather((mesh.cell_gid[:nc], mesh.node_mid[mesh.cells[:nc]]), root=0)
-    if comm.rank == 0:
-        N = mesh.n_nodes
-        pts, V, p = np.zeros((N, 2)), np.zeros((N, 2)), np.zeros(N)
-        for mid, x, v, pp in nodes:
-            pts[mid], V[mid], p[mid] = x, v, pp
-        conn = np.zeros((mesh.n_cells, 3), dtype=np.int64)
-        for gid, c in cells:
-            conn[gid] = c
-        io.write_fields(out_dir, pts, conn, V, p, s.t, s.step)
 
 
 def report(summary):

@@ -103,6 +103,14 @@ class Operators:
     ksp_p: PETSc.KSP
     ml: np.ndarray        # lumped mass of the owned nodes
 
+    def destroy(self):
+        """Free the solvers and matrices now, in order, while MPI is up: left to PETSc's exit
+        clean-up (PetscGarbageCleanup at Python's exit), SuperLU_DIST's factor frees a
+        communicator twice and the rank aborts (double free) after a finished run."""
+        for obj in (self.ksp_v, self.ksp_p, self.K, self.G, self.C, self.S, self.S_Pi, self.M,
+                    self.v_lift, self.p_lift):
+            obj.destroy()
+
 
 def build_operators(mesh, bc, case, dt):
     """Assemble every constant matrix and factorise the two implicit systems once."""

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import pytest
 
-from pfem2mpi.io import read_forces
+from pfem2mpi.io import read_fields, read_forces
 
 from conftest import ROOT, mpirun
 
@@ -82,7 +82,7 @@ def test_exact_continuation_same_rank_count(reference, base, n):
     assert np.array_equal(b["step"], np.arange(1, 2 * N + 1))
     assert np.array_equal(a["time"], b["time"])
     assert_close(a, b, 1e-12, exact=(n == 1))
-    fa, fb = np.load(reference[n] / "fields.npz"), np.load(d / "fields.npz")
+    fa, fb = read_fields(reference[n]), read_fields(d)
     for k in ("velocity", "pressure"):
         err = np.abs(fa[k] - fb[k]).max() / np.abs(fa[k]).max()
         assert err <= (0.0 if n == 1 else 1e-12), (k, err)
@@ -162,7 +162,7 @@ def test_keeps_newest_k(base):
 def test_xdmf_series_reads_with_meshio(reference, n):
     import meshio
     d = reference[n]
-    fields = np.load(d / "fields.npz")
+    fields = read_fields(d)
     with meshio.xdmf.TimeSeriesReader(str(d / "fields.xdmf")) as r:
         points, cells = r.read_points_cells()
         assert r.num_steps == 4                      # steps 0, 4, 8, 12
@@ -273,6 +273,6 @@ def test_exact_continuation_trapezoidal(base):
     run(1, ref, "--steps", "6", *trap)
     run(1, cont, "--restart", ckpt(ref, 3), "--steps", "3", *trap)
     assert_close(forces(ref), forces(cont), 0.0, exact=True)
-    fa, fb = np.load(ref / "fields.npz"), np.load(cont / "fields.npz")
+    fa, fb = read_fields(ref), read_fields(cont)
     for k in ("velocity", "pressure"):
         assert np.array_equal(fa[k], fb[k]), k

@@ -84,3 +84,17 @@ def test_expressions_evaluate_on_arrays():
     v = evaluate("4*1.5*y*(0.41-y)/0.41**2", 0 * x, x, 0.0)
     assert np.allclose(v, [0.0, 1.5, 0.0])
     assert np.allclose(evaluate(2, x, x, 1.0), 2.0)
+
+
+def test_set_mesh_file_replaces_the_generator_on_every_shipped_case(tmp_path, monkeypatch):
+    (tmp_path / "my.msh").write_text("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n")
+    monkeypatch.chdir(tmp_path)                  # a --set path is relative to where one runs
+    names = sorted(n for n in os.listdir(CASES) if n.endswith(".toml"))
+    assert len(names) >= 7
+    for name in names:
+        case = load_case(os.path.join(CASES, name), ["mesh.file='my.msh'"])
+        assert case["mesh"]["file"] == str(tmp_path / "my.msh")
+        assert case["mesh"]["generator"] is None and case["mesh"]["params"] == {}
+        # and back: a generator replaces the file
+        again = load_case(os.path.join(CASES, name), ["mesh.file='my.msh'", "mesh.generator='cavity'"])
+        assert again["mesh"]["file"] is None and again["mesh"]["generator"] == "cavity"

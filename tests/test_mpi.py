@@ -9,7 +9,7 @@ import os
 import numpy as np
 import pytest
 
-from pfem2mpi.io import read_forces
+from pfem2mpi.io import read_fields, read_forces
 
 from conftest import ROOT, mpirun
 
@@ -32,7 +32,7 @@ def runs(request, tmp_path_factory):
         r = mpirun(n, [os.path.join(ROOT, "cases", f"{name.split()[0]}.toml"), "--out", str(d)]
                    + COARSE + CASES[name], env=env)
         assert r.returncode == 0, r.stderr[-3000:]
-        out[n] = {"fields": dict(np.load(d / "fields.npz")),
+        out[n] = {"fields": read_fields(d),
                   "summary": json.loads((d / "summary.json").read_text()),
                   "forces": read_forces(d / "forces_cylinder.csv"),
                   "steps": np.loadtxt(d / "steps.csv", delimiter=",", skiprows=1)}
@@ -114,3 +114,30 @@ def test_dmplex_carries_the_metis_partition_and_overlap(tmp_path, n):
     assert all(f[3] == "True" for f in found)
     assert sum(int(f[1]) for f in found) == int(found[0][4])
     assert min(int(f[2]) for f in found) > 0
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
+def test_final_fields_in_hdf5_and_mesh_file_from_the_command_line(tmp_path, n):
+    """`--set mesh.file=...` on a case with a generator runs on that file; the final fields are
+    fields.h5's only output when output.every = 0 (written in blocks by every rank)."""
+    from pfem2mpi import geometry
+    from pfem2mpi.mesh import read_gmsh
+    msh = tmp_path / "my.msh"
+    geometry.generate("cavity", {"size": 0.1, "wall_size": 0.1}, str(msh))
+    gm = read_gmsh(str(msh))
+    d = tmp_path / "run"
+    r = mpirun(n, [os.path.join(ROOT, "cases", "cavity_re100.toml"), "--out", str(d), "--set",
+                   f"mesh.file='{msh}'", "--steps", "3", "--quiet"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((d / "summary.json").read_text())
+    assert s["cells"] == len(gm.cells) == 248 and s["nodes"] == len(gm.points)
+    f = read_fields(d)
+    assert f["step"] == 3 and abs(f["time"] - 0.06) < 1e-12        # dt 0.02
+    assert np.array_equal(f["points"], gm.points) and np.array_equal(f["cells"], gm.cells)
+    lid = np.isclose(f["points"][:, 1], 1.0) & (f["points"][:, 0] > 0) & (f["points"][:, 0] < 1)
+    assert np.allclose(f["velocity"][lid], [1.0, 0.0])             # the lid's value
+    import h5py
+    with h5py.File(d / "fields.h5") as h:
+        assert sorted(k for k in h if k.startswith("step_")) == ["step_00000003"]
+    assert not (d / "fields.npz").exists()

@@ -11,6 +11,8 @@ import os
 import numpy as np
 import pytest
 
+from pfem2mpi.io import read_fields
+
 from conftest import mpirun
 
 GEO = """
@@ -60,7 +62,7 @@ def test_poiseuille_held_at_large_cfl(tmp_path, scheme):
     assert s["cfl_max"] > 5.0                  # the large-CFL regime (measured 6.6)
     # the path scheme warns above max CFL 5, once, even with --quiet
     assert r.stderr.count("warning: max CFL") == (1 if scheme == "path" else 0), r.stderr[-2000:]
-    f = np.load(tmp_path / "run" / "fields.npz")
+    f = read_fields(tmp_path / "run")
     x, V, p = f["points"], f["velocity"], f["pressure"].ravel()
     # away from the inlet (where reseeded particles enter) and the outlet (whose natural condition
     # of the symmetric-gradient form is not Poiseuille's)

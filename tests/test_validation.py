@@ -11,7 +11,7 @@ import os
 import numpy as np
 import pytest
 
-from pfem2mpi.io import probe
+from pfem2mpi.io import probe, read_fields
 
 from conftest import DATA, ROOT, mpirun
 
@@ -24,7 +24,7 @@ def ghia(re):
 
 
 def centreline_deviation(out_dir, re):
-    f = dict(np.load(os.path.join(out_dir, "fields.npz")))
+    f = read_fields(out_dir)
     u, v = ghia(re)
     pu, _ = probe(f, np.stack([np.full(len(u), 0.5), u[:, 0]], 1))
     pv, _ = probe(f, np.stack([v[:, 0], np.full(len(v), 0.5)], 1))
