@@ -104,9 +104,9 @@ class Operators:
     ml: np.ndarray        # lumped mass of the owned nodes
 
     def destroy(self):
-        """Free the solvers and matrices now, in order, while MPI is up: left to PETSc's exit
-        clean-up (PetscGarbageCleanup at Python's exit), SuperLU_DIST's factor frees a
-        communicator twice and the rank aborts (double free) after a finished run."""
+        """Free the solvers and matrices at the end of a run, in order, while MPI is up, rather
+        than in PETSc's clean-up at Python's exit.  (It does not cure the heap corruption of
+        SuperLU_DIST on both systems: see the README's Known limitations.)"""
         for obj in (self.ksp_v, self.ksp_p, self.K, self.G, self.C, self.S, self.S_Pi, self.M,
                     self.v_lift, self.p_lift):
             obj.destroy()
