@@ -8,7 +8,7 @@ and writes an ASCII gmsh .msh file, format 4.1.
     generate("dfg", {"size": 0.02}, "dfg.msh")
 
 Kinds (see each function's docstring for geometry, boundary names, params):
-"dfg", "cavity", "cylinder_box", "naca0012".
+"dfg", "cavity", "cylinder_box", "naca0012", "rectangle".
 
 Written for the gmsh 4.8 Python API (Debian). If gmsh is already initialized
 by the caller, the generator uses that session (and its global options are
@@ -283,6 +283,24 @@ def cylinder_box(params, path, max_cells=None):
         _mesh_and_write(surface, groups, fields, path, max_cells)
 
 
+def rectangle(params, path, max_cells=None):
+    """A rectangle [x0, x1] x [y0, y1] of uniform size (for exact solutions).
+
+    Names: "left" (x=x0), "right" (x=x1), "bottom" (y=y0), "top" (y=y1).
+    Params: size (0.05), x0 (0), x1 (1), y0 (0), y1 (1).
+    """
+    p = _params("rectangle", params, size=0.05, x0=0.0, x1=1.0, y0=0.0, y1=1.0)
+    if not (p["x1"] > p["x0"] and p["y1"] > p["y0"]):
+        raise ValueError(f"rectangle: needs x1 > x0 and y1 > y0, got {p}")
+    with _new_model("rectangle"):
+        outer, sides = _rectangle(p["x0"], p["y0"], p["x1"], p["y1"])
+        surface = gmsh.model.occ.addPlaneSurface([outer])
+        groups = {"left": [sides["left"]], "right": [sides["right"]],
+                  "bottom": [sides["bottom"]], "top": [sides["top"]]}
+        fields = [_distance_threshold(list(sides.values()), p["size"], p["size"], 0.0, 1.0)]
+        _mesh_and_write(surface, groups, fields, path, max_cells)
+
+
 def _naca0012_points(n, alpha_deg):
     """Upper (trailing edge -> leading edge) and lower (leading -> trailing
     edge) NACA 0012 surface points, n per side with cosine spacing, chord 1,
@@ -341,6 +359,7 @@ GENERATORS = {
     "cavity": cavity,
     "cylinder_box": cylinder_box,
     "naca0012": naca0012,
+    "rectangle": rectangle,
 }
 
 

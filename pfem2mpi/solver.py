@@ -364,6 +364,13 @@ class Solver:
                 self.arrival_kick[:] = -(self.w_arrival * dt / rho) * self.Pi.a
                 self.dVhh.a[:] += self.arrival_kick
                 self.dVhh.a[empty] -= (self.w_departure * dt / rho) * self.Pi.a[empty]
+            # at velocity-boundary nodes the increment is known; the projection's value there
+            # (a fit over a one-sided shadow region) reached the interior through the mass
+            # matrix of IV and the particle correction VII (Kovasznay flow, h = 0.05: single
+            # nodes next to a boundary crossed by the flow off by 0.2-0.8; L2 error 3.2e-2 ->
+            # 7.0e-3, see the README's verification)
+            self.dVhh.a[bc.vel_nodes] = VD1 - s.V.a[bc.vel_nodes]
+            self.arrival_kick[bc.vel_nodes] = 0.0
             self.dVhh.update()
             self.counters.empty_nodes += len(empty)
 
