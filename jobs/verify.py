@@ -38,12 +38,13 @@ _F = "exp(-2*{nu}*{k}**2*t)".format(**TG)
 SOLUTIONS = {
     "kovasznay": dict(
         box=(-0.5, 1.0, -0.5, 1.5), nu=1.0 / 40.0, end=3.0, umax=2.6,
-        u=f"1 - exp({LAM!r}*x)*cos(2*pi*y)",
+        u=f"1 - exp({LAM!r}*x)*cos(2*pi*y)", p=f"0.5*(1 - exp({2 * LAM!r}*x))",
         v=f"{LAM / (2 * math.pi)!r}*exp({LAM!r}*x)*sin(2*pi*y)"),
     "taylor_green": dict(
         box=(0.0, 1.0, 0.0, 1.0), nu=TG["nu"], end=1.0, umax=TG["A"] + math.hypot(TG["U"], TG["V"]),
         u=f"{TG['U']} - {TG['A']}*cos({TG['k']!r}*{_X})*sin({TG['k']!r}*{_Y})*{_F}",
-        v=f"{TG['V']} + {TG['A']}*sin({TG['k']!r}*{_X})*cos({TG['k']!r}*{_Y})*{_F}"),
+        v=f"{TG['V']} + {TG['A']}*sin({TG['k']!r}*{_X})*cos({TG['k']!r}*{_Y})*{_F}",
+        p=f"-{TG['A'] ** 2 / 4!r}*(cos({2 * TG['k']!r}*{_X}) + cos({2 * TG['k']!r}*{_Y}))*{_F}**2"),
 }
 
 
@@ -55,7 +56,7 @@ def case_text(sol, h, dt):
             f"params = {{ size = {h!r}, x0 = {x0}, x1 = {x1}, y0 = {y0}, y1 = {y1} }}\n"
             f"[fluid]\ndensity = 1.0\nviscosity = {sol['nu']!r}\n"
             f"[time]\ndt = {dt!r}\nend = {sol['end']!r}\n"
-            f'[initial]\n{vel}\n[output]\nplot = false\nprogress_every = 100000\n'
+            f'[initial]\n{vel}\npressure = "{sol["p"]}"\n[output]\nplot = false\nprogress_every = 100000\n'
             f"[checkpoint]\nat_end = false\n" + bcs)
 
 

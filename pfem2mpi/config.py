@@ -54,10 +54,13 @@ SCHEMA = {
                                                     # departure, half at the arrival) or "path" (paper)
         "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e
                                                     # (arrival); e > 0 damps the kl = pi mode
+        "viscous": (str, "path"),           # K V^n: "path" (the paper: in a^n along the
+                                            # streamlines) or "mesh" (in the implicit step IV)
         "petsc_options": (dict, {}),
     },
     "initial": {
         "velocity": (list, ["0", "0"]),
+        "pressure": ((float, str), 0.0),   # a number or an expression (Dirichlet values win)
     },
     "forces": {
         "boundaries": (list, []),
@@ -125,6 +128,12 @@ def _typed(value, typ, where):
         return value
     if typ in (str, bool, list, dict) and isinstance(value, typ):
         return value
+    if isinstance(typ, tuple):          # a number or an expression
+        if isinstance(value, str):
+            return value
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise CaseError(f"{where} = {value!r}: expected a number or an expression")
     raise CaseError(f"{where} = {value!r}: expected {typ.__name__}")
 
 
@@ -208,6 +217,9 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
     if not 0 <= case["solver"]["streamline_extrapolation"] <= 1:
         raise CaseError(f"{source}: solver.streamline_extrapolation must be in [0, 1]")
+    if case["solver"]["viscous"] not in ("path", "mesh"):
+        raise CaseError(f"{source}: solver.viscous = {case['solver']['viscous']!r}: "
+                        "expected 'path' or 'mesh'")
     if case["solver"]["pressure_gradient"] not in ("trapezoidal", "path"):
         raise CaseError(f"{source}: solver.pressure_gradient = {case['solver']['pressure_gradient']!r}: "
                         "expected 'trapezoidal' or 'path'")
@@ -227,6 +239,7 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: initial.velocity must have 2 components")
     for i, e in enumerate(iv):
         check_expression(e, f"{source}: initial.velocity[{i}]")
+    check_expression(case["initial"]["pressure"], f"{source}: initial.pressure")
 
     bcs = raw.get("boundary", {})
     if not isinstance(bcs, dict) or not bcs:

@@ -261,6 +261,8 @@ class Solver:
         self.dp = Nodal(mesh, 1)
         self.work2 = Nodal(mesh, 2)
         self.rhs_v = self.ops.K.createVecLeft()
+        self.KV = self.ops.K.createVecLeft()
+        self.viscous_on_path = case["solver"]["viscous"] == "path"
         self.rhs_p = self.ops.C.createVecLeft()
         self.fix_v = self.ops.K.createVecRight()
         self.fix_p = self.ops.C.createVecLeft()
@@ -283,6 +285,13 @@ class Solver:
         require_finite(self.comm, V.a, mesh.points, mesh.node_mid,
                        self.case.get("source", "the case"), "initial.velocity", (ex, ey), 0.0)
         V.a[self.bc.vel_nodes] = self.bc.velocity(mesh, 0.0)
+        ep = self.case["initial"]["pressure"]
+        p.a[:, 0] = evaluate(ep, x, y, 0.0)
+        require_finite(self.comm, p.a, mesh.points, mesh.node_mid,
+                       self.case.get("source", "the case"), "initial.pressure", (ep,), 0.0)
+        if self.bc.pinned:      # the pressure is fixed to 0 at mesh node 0: shift to match
+            own0 = mesh.node_mid[:mesh.n_own_nodes] == 0
+            p.a[:, 0] -= self.comm.allreduce(float(p.a[:mesh.n_own_nodes, 0][own0].sum()))
         p.a[self.bc.p_nodes, 0] = self.bc.pressure(mesh, 0.0)
         parts = P.initial_particles(mesh, self.pc["initial_per_subelement"], V.a)
         s = State(V, p, parts)
@@ -301,9 +310,11 @@ class Solver:
 
         with T("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
-            ops.K.mult(s.V.vec, self.A.vec)                   # K V
+            ops.K.mult(s.V.vec, self.KV)                      # K V
             w = 1.0 if self.pressure_gradient == "path" else 0.0   # p^n along the path or not
-            self.A.own[:] = -(self.A.own + w * self.Pi.own) / (rho * self.ops.ml[:, None])
+            wv = 1.0 if self.viscous_on_path else 0.0              # K V^n along the path or not
+            with self.KV as kv:
+                self.A.own[:] = -(wv * kv.reshape(-1, 2) + w * self.Pi.own) / (rho * self.ops.ml[:, None])
             self.Pi.own[:] /= self.ops.ml[:, None]
             self.Pi.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
@@ -380,6 +391,8 @@ class Solver:
             fixv.a[:] = 0.0
             fixv.a[bc.vel_nodes] = VD1 - s.V.a[bc.vel_nodes]
             ops.M.mult(self.dVhh.vec, self.rhs_v)
+            if not self.viscous_on_path:          # the viscous force of V^n on the mesh
+                self.rhs_v.axpy(-dt, self.KV)
             ops.v_lift.mult(fixv.vec, self.fix_v)
             self.rhs_v.axpy(-1.0, self.fix_v)
             with self.rhs_v as r:

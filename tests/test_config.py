@@ -1,5 +1,6 @@
 """Case files: defaults, overrides, and clear errors for bad keys and values."""
 import os
+import re
 
 import numpy as np
 import pytest
@@ -66,9 +67,13 @@ def test_override_and_defaults(tmp_path):
     (["forces.boundaries=['cylinder']"], "cylinder"),
     (["solver.pressure_gradient='midpoint'"], "pressure_gradient"),
     (["solver.pressure_offcentring=0.7"], "pressure_offcentring"),
+    (["solver.viscous='both'"], "solver.viscous = 'both': expected 'path' or 'mesh'"),
+    (["initial.pressure='x.real'"], "initial.pressure = 'x.real': 'x.real' (Attribute)"),
+    (["initial.pressure=true"], "initial.pressure = True: expected a number or an expression"),
+    (["mesh.max_cells=0"], "mesh.max_cells = 0: must be positive"),
 ])
 def test_bad_values_name_the_problem(tmp_path, override, message):
-    with pytest.raises(CaseError, match=message.replace("(", r"\(")):
+    with pytest.raises(CaseError, match=re.escape(message)):
         load_case(write(tmp_path, BASE), override)
 
 
