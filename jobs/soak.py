@@ -5,7 +5,7 @@
 
 Run i (0-based) uses ranks[i % len(ranks)] MPI ranks on a tiny mesh of a case (default the
 Re 100 cavity with mesh size 0.1, 3 steps), each into a fresh --out directory.  Every
---kill-every-th run is instead a long one whose whole process group (mpirun and its ranks) is
+--kill-every-th run is instead a long one whose processes (mpirun and its ranks) are all
 SIGKILLed after a random delay, so that the next run follows a killed one (left-over Open MPI
 session directories, numba cache files, ...); killed runs are not counted.
 
@@ -19,7 +19,8 @@ files and the command of every failed run are kept in --keep/run-NNNN/.
 --direct-stderr runs each rank as `sh -c 'exec python ... 2>DIR/rank$OMPI_COMM_WORLD_RANK.err'`:
 its stderr goes straight to a file, not through mpirun's I/O forwarding.  PYTHONFAULTHANDLER=1
 is always exported.  --phase-log runs the ranks through jobs/_soak_rank.py, which appends a
-line per start-up stage to DIR/rank<r>.phase.
+line per start-up stage to DIR/rank<r>.phase.  --exit-trace preloads jobs/soak_exit_trace.c: a
+non-zero exit() logs its C backtrace (and the Python stacks) to DIR/rank<r>.exit (.pystack).
 
 Last line: `soak: F failures of N runs (kind: count, ...; K killed runs, T s)`.
 """
@@ -53,6 +54,10 @@ def parse():
                    help="each rank's stderr goes straight to a file, not through mpirun")
     p.add_argument("--phase-log", action="store_true",
                    help="ranks log their start-up phases (jobs/_soak_rank.py)")
+    p.add_argument("--exit-trace", action="store_true",
+                   help="preload jobs/soak_exit_trace.c (built with gcc): a non-zero exit() or "
+                        "_exit() in a rank logs its C backtrace to DIR/rank<r>.exit (and, with "
+                        "--phase-log, the Python stacks to DIR/rank<r>.pystack)")
     p.add_argument("--case", default=os.path.join(ROOT, "cases", "cavity_re100.toml"))
     p.add_argument("--set", action="append", default=None, metavar="SECTION.KEY=VALUE",
                    help="case overrides (default: mesh.params.size=0.1, wall_size=0.1)")
@@ -68,7 +73,7 @@ def parse():
     return p.parse_args()
 
 
-def command(args, nranks, out, logs, steps):
+def command(args, nranks, out, logs, steps, preload=None):
     overrides = args.set if args.set is not None else ["mesh.params.size=0.1",
                                                        "mesh.params.wall_size=0.1"]
     prog = ([os.path.join(ROOT, "jobs", "_soak_rank.py")] if args.phase_log
@@ -78,8 +83,29 @@ def command(args, nranks, out, logs, steps):
         py += ["--set", s]
     if args.direct_stderr:
         py = ["sh", "-c", 'exec "$@" 2>"$SOAK_LOGS/rank$OMPI_COMM_WORLD_RANK.err"', "sh"] + py
+    pre = ["-x", f"LD_PRELOAD={preload}"] if preload else []
     return ["mpirun", "-n", str(nranks), "--oversubscribe", "-x", "SOAK_LOGS", "-x",
-            "SOAK_PHASE_DIR", "-x", "PYTHONFAULTHANDLER", "-x", "PYTHONPATH"] + py
+            "SOAK_PHASE_DIR", "-x", "PYTHONFAULTHANDLER", "-x", "PYTHONPATH"] + pre + py
+
+
+def descendants(pid):
+    """pid and every process below it (Open MPI puts each rank in a process group of its own,
+    so a killpg of mpirun's group would leave the ranks running)."""
+    children = collections.defaultdict(list)
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children[ppid].append(int(d))
+    out, todo = [], [pid]
+    while todo:
+        q = todo.pop()
+        out.append(q)
+        todo += children.get(q, [])
+    return out
 
 
 def classify(rc, timed_out, out, err, logs, out_dir):
@@ -112,6 +138,11 @@ def main():
                PYTHONFAULTHANDLER="1")
     env["PYTHONPATH"] = ROOT + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     os.makedirs(args.keep, exist_ok=True)
+    preload = None
+    if args.exit_trace:
+        preload = os.path.join(base, "soak_exit_trace.so")
+        subprocess.run(["gcc", "-shared", "-fPIC", "-O1", "-o", preload,
+                        os.path.join(ROOT, "jobs", "soak_exit_trace.c"), "-ldl"], check=True)
     kinds = collections.Counter()
     failures = killed = counted = i = 0
     t0 = time.perf_counter()
@@ -124,7 +155,7 @@ def main():
         os.makedirs(logs)
         env["SOAK_LOGS"] = logs
         env["SOAK_PHASE_DIR"] = logs if args.phase_log else ""
-        cmd = command(args, nranks, out_dir, logs, 100000 if kill else args.steps)
+        cmd = command(args, nranks, out_dir, logs, 100000 if kill else args.steps, preload)
         stdin = subprocess.DEVNULL if args.stdin == "devnull" else None
         t = time.perf_counter()
         p = subprocess.Popen(cmd, stdin=stdin, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -134,7 +165,11 @@ def main():
         try:
             out, err = p.communicate(timeout=delay)
         except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+            for q in descendants(p.pid):      # mpirun and its ranks, at once
+                try:
+                    os.kill(q, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
             out, err = p.communicate()
             timed_out = not kill
         dt = time.perf_counter() - t
@@ -178,7 +213,8 @@ def main():
     wall = time.perf_counter() - t0
     detail = ", ".join(f"{k}: {n}" for k, n in kinds.most_common())
     opts = " ".join(o for o, on in (("direct-stderr", args.direct_stderr),
-                                    ("phase-log", args.phase_log)) if on)
+                                    ("phase-log", args.phase_log),
+                                    ("exit-trace", args.exit_trace)) if on)
     print(f"soak: {failures} failures of {counted} runs ({detail}{'; ' if detail else ''}"
           f"{killed} killed runs, ranks {' '.join(map(str, args.ranks))}"
           f"{', ' + opts if opts else ''}, {wall:.0f} s)", flush=True)
