@@ -54,10 +54,31 @@ def _quiet_stderr():
         os.close(saved)
 
 
+def _gmsh_ever_initialized():
+    """False if gmsh.initialize() has never run in this process (then no other gmsh API call
+    may be made, see _gmsh_initialized); True if it has, or if this cannot be told."""
+    import ctypes
+    try:        # gmsh's option context, created by the first initialize()
+        return ctypes.c_void_p.in_dll(gmsh.lib, "_ZN3CTX9_instanceE").value is not None
+    except (AttributeError, ValueError):
+        return True
+
+
 def _gmsh_initialized():
-    """gmsh 4.8 has no gmsh.isInitialized(): before the first initialize()
-    API calls print an error and return empty values, after finalize() they
-    raise. An initialized gmsh always has at least one model."""
+    """Whether gmsh is initialized (by us or by the caller).  gmsh 4.8 has no
+    gmsh.isInitialized(), and its API calls made before the first initialize()
+    are not safe: they report "Gmsh has not been initialized" with Msg::Error,
+    which then reads General.AbortOnError from an option context that was just
+    allocated and never initialized (CTX::CTX() leaves it as heap garbage), and
+    exits the process with status 1 when that garbage happens to be 4 -- here
+    with stderr silenced: the rare silent exit 1 of rank 0 at start-up.  So
+    such a call is made only once gmsh has been initialized at least once in
+    this process: after finalize() API calls raise (AbortOnError stays the
+    API's 2), and an initialized gmsh always has at least one model."""
+    if hasattr(gmsh, "isInitialized"):          # newer gmsh
+        return bool(gmsh.isInitialized())
+    if not _gmsh_ever_initialized():
+        return False
     try:
         with _quiet_stderr():
             return len(gmsh.model.list()) > 0
