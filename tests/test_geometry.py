@@ -142,6 +142,38 @@ def test_uses_existing_gmsh_session(tmp_path):
     assert read_mesh(tmp_path / "c.msh")[0][1] == {"lid", "walls"}
 
 
+def test_no_gmsh_call_before_the_first_initialize(tmp_path):
+    """gmsh 4.8's API calls before the first initialize() may exit the process with status 1
+    (Msg::Error reads an uninitialized General.AbortOnError): in a fresh process, generating and
+    reading a mesh must not make one.  Every gmsh.model call before initialize() fails here."""
+    import subprocess
+    import sys
+    script = f"""
+import gmsh
+calls, init = [], gmsh.initialize
+def guard(name, fn):
+    def f(*a, **k):
+        if not calls:
+            raise SystemExit(f"gmsh.{{name}} called before gmsh.initialize()")
+        return fn(*a, **k)
+    return f
+for name in ("list", "add", "getCurrent"):
+    setattr(gmsh.model, name, guard("model." + name, getattr(gmsh.model, name)))
+def initialize(*a, **k):
+    calls.append(1)
+    return init(*a, **k)
+gmsh.initialize = initialize
+from pfem2mpi import geometry, mesh
+geometry.generate("cavity", {{"size": 0.3}}, {str(tmp_path / "c.msh")!r})
+mesh.read_gmsh({str(tmp_path / "c.msh")!r})
+print("ok", len(calls))
+"""
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert r.returncode == 0 and r.stdout.split() == ["ok", "2"], r.stdout + r.stderr
+
+
 def test_unknown_kind():
     with pytest.raises(ValueError, match="no_such_kind") as err:
         geometry.generate("no_such_kind", {}, "unused.msh")
