@@ -112,8 +112,11 @@ def table(rows):
     out = [head]
     for i, r in enumerate(rows):
         order = ""
-        if i and rows[i - 1]["h"] != r["h"]:
-            order = f"{math.log(rows[i - 1]['l2'] / r['l2']) / math.log(rows[i - 1]['h'] / r['h']):.2f}"
+        prev = [q for q in rows[:i] if q["h"] != r["h"] and abs(q["dt"] / q["h"] - r["dt"] / r["h"])
+                < 1e-9 * r["dt"] / r["h"]]     # the coarser mesh at the same CFL
+        if prev:
+            q = prev[-1]
+            order = f"{math.log(q['l2'] / r['l2']) / math.log(q['h'] / r['h']):.2f}"
         out.append(f"| {r['h']:g} | {r['dt']:.4g} | {r['cells']} | {r['cfl_max']:.2f} | "
                    f"{r['l2']:.3e} | {order} | {r['max']:.3e} | {r['rms_boundary']:.3e} | "
                    f"{r['rms_interior']:.3e} | {r['rms_boundary'] / r['rms_interior']:.2f} | "

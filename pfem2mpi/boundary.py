@@ -71,7 +71,8 @@ class BoundaryConditions:
         first = None
         if len(bad):
             i = bad[np.argmin(mesh.node_mid[self.p_nodes[bad]])]
-            k = next(k for k, (_, sel) in enumerate(self.p_expr) if sel[i])
+            # the boundary listed last wins at a shared node (as in pressure())
+            k = max(k for k, (_, sel) in enumerate(self.p_expr) if sel[i])
             first = (int(mesh.node_mid[self.p_nodes[i]]),
                      _not_finite(self.source, f"boundary.{self.p_names[k]}.pressure",
                                  self.p_expr[k][0], mesh.points[self.p_nodes[i]], t))

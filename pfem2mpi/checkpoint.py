@@ -26,13 +26,14 @@ import numpy as np
 
 from . import h5
 from . import particles as P
-from .config import CaseError, to_toml
+from .config import REQUIRED, SCHEMA, CaseError, to_toml
 from .parallel import block, block_rank, check_all, exchange, fetch, on_root, records
 
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
 NAME = re.compile(r"ckpt_(\d+)\.h5$")
 # what a restart may change; every other key of the case must equal the checkpoint's
-MAY_CHANGE = {"name", "source", "time.end", "time.max_steps", "time.dt", "time.max_cfl",
+MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.pressure",
+              "time.end", "time.max_steps", "time.dt", "time.max_cfl",
               "forces.average_from", "forces.smooth_time"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
 
@@ -166,6 +167,11 @@ def case_differences(old, new):
     """Keys (section.key) whose values differ between two resolved cases, except those a
     restart may change."""
     a, b = _flat(old), _flat(new)
+    for k in set(b) - set(a):       # a key added since the checkpoint was written: its default
+        sec, _, key = k.partition(".")
+        typ_default = SCHEMA.get(sec, {}).get(key)
+        if typ_default is not None and typ_default[1] is not REQUIRED:
+            a[k] = typ_default[1]
     diffs = []
     for k in sorted(set(a) | set(b)):
         if k in MAY_CHANGE or k.split(".")[0] in MAY_CHANGE_SECTIONS:
@@ -205,8 +211,8 @@ def check_case(path, attrs, case):
     if diffs:
         raise CheckpointError(f"checkpoint {path!r} was written for another case: " + "; ".join(diffs)
                               + " (only time.end, time.max_steps, time.dt, time.max_cfl, [output], "
-                              "[checkpoint], forces.average_from/smooth_time and [reference] may "
-                              "change)")
+                              "[checkpoint], forces.average_from/smooth_time, [initial], "
+                              "mesh.max_cells and [reference] may change)")
 
 
 def check_mesh(path, attrs, mesh):

@@ -36,6 +36,7 @@ UNARY = {ast.USub: operator.neg, ast.UAdd: operator.pos}
 COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge,
            ast.Eq: operator.eq, ast.NotEq: operator.ne}
 MAX_LENGTH = 2000       # characters: a boundary formula, not a program
+MAX_DEPTH = 60          # nesting of operations and calls
 
 
 class ExpressionError(ValueError):
@@ -56,14 +57,22 @@ def _token(node):
         return type(node).__name__
 
 
-def _check(node):
-    """Raise ExpressionError at the first node outside the whitelist."""
+def _check(node, depth=0):
+    """Raise ExpressionError at the first node outside the whitelist, or nested deeper than
+    MAX_DEPTH (evaluation recurses as deep, and holds an array per level)."""
+    if depth > MAX_DEPTH:
+        raise ExpressionError(f"nested more than {MAX_DEPTH} deep")
+    depth += 1
     if isinstance(node, ast.Expression):
-        return _check(node.body)
+        return _check(node.body, depth)
     if isinstance(node, ast.Constant):
         v = node.value
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ExpressionError(f"{_token(node)!r} is not a number")
+        try:
+            float(v)
+        except OverflowError:
+            raise ExpressionError(f"the number {str(v)[:20]}... is too large for a float") from None
         return
     if isinstance(node, ast.Name):
         if node.id not in VARIABLES and node.id not in CONSTANTS:
@@ -72,17 +81,17 @@ def _check(node):
     if isinstance(node, ast.BinOp):
         if type(node.op) not in BINARY:
             raise ExpressionError(f"operator in {_token(node)!r} is not allowed")
-        _check(node.left)
-        return _check(node.right)
+        _check(node.left, depth)
+        return _check(node.right, depth)
     if isinstance(node, ast.UnaryOp):
         if type(node.op) not in UNARY:
             raise ExpressionError(f"operator in {_token(node)!r} is not allowed")
-        return _check(node.operand)
+        return _check(node.operand, depth)
     if isinstance(node, ast.Compare):
         if any(type(op) not in COMPARE for op in node.ops):
             raise ExpressionError(f"comparison in {_token(node)!r} is not allowed")
         for n in [node.left] + node.comparators:
-            _check(n)
+            _check(n, depth)
         return
     if isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
@@ -93,7 +102,7 @@ def _check(node):
         if len(node.args) != n:
             raise ExpressionError(f"{node.func.id} takes {n} argument(s), got {len(node.args)}")
         for a in node.args:
-            _check(a)
+            _check(a, depth)
         return
     raise ExpressionError(f"{_token(node)!r} ({type(node).__name__}) is not allowed")
 
@@ -112,7 +121,7 @@ def parse(text):
     try:
         _check(tree)
     except RecursionError:
-        raise ExpressionError("nested too deeply") from None
+        raise ExpressionError(f"nested more than {MAX_DEPTH} deep") from None
     return tree.body
 
 

@@ -180,26 +180,41 @@ class TooLarge(ValueError):
     """The mesh asked for would have more triangles than mesh.max_cells."""
 
 
+def _triangles():
+    return sum(len(t) for t in gmsh.model.mesh.getElements(2)[1])
+
+
 def estimate_triangles(size_factor=1.0, target=2000):
     """Triangles the current model's 2D mesh would have, estimated without making it: the
     model is meshed with all sizes scaled by F = 2^16, 2^15, ... (Mesh.MeshSizeFactor) until a
     mesh has `target` triangles, and the count scales as F^2 (within 3% of the real count on
-    every generator here, in 0.02-0.3 s).  Returns (estimate, whether the real mesh is in place,
-    i.e. F reached 1)."""
+    every generator here, in 0.02-0.3 s).  A mesh whose count does not follow the factor
+    (transfinite or extruded surfaces) counts as it is.  Returns (estimate, whether the real
+    mesh is in place: already meshed, or F reached 1)."""
     model = gmsh.model
-    F = 2.0 ** 16
+    if _triangles():                    # a .geo file that meshes itself ("Mesh 2;")
+        return _triangles(), True
+    F, prev = 2.0 ** 16, None
     while True:
         gmsh.option.setNumber("Mesh.MeshSizeFactor", F * size_factor)
         model.mesh.generate(2)
-        n = sum(len(t) for t in model.mesh.getElements(2)[1])
+        n = _triangles()
         if n >= target or F <= 1.0:
             break
         model.mesh.clear()
-        F /= 2.0
-    if F > 1.0:
+        prev, F = n, F / 2.0
+    done = F <= 1.0
+    if not done:
         model.mesh.clear()
+        if prev is None:                # the first mesh is already large: see how it scales
+            gmsh.option.setNumber("Mesh.MeshSizeFactor", 2.0 * F * size_factor)
+            model.mesh.generate(2)
+            prev = _triangles()
+            model.mesh.clear()
     gmsh.option.setNumber("Mesh.MeshSizeFactor", size_factor)
-    return n * F * F, F <= 1.0
+    if not done and prev > n / 2:       # the count does not follow the sizes
+        return n, False
+    return (n if done else n * F * F), done
 
 
 def generate_2d(max_cells, what, size_factor=1.0):

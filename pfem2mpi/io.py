@@ -129,6 +129,9 @@ def read_fields(run_dir, step=None):
         if not steps:
             raise ValueError(f"{run_dir}/fields.h5 holds no fields")
         step = steps[-1] if step is None else step
+        if step not in steps:
+            raise ValueError(f"{run_dir}/fields.h5 has no output of step {step}; it has steps "
+                             f"{steps[:5]}{' ...' if len(steps) > 5 else ''}")
         g = f[f"step_{step:08d}"]
         return {"points": f["mesh/points"][...], "cells": f["mesh/cells"][...],
                 "velocity": g["velocity"][:, :2], "pressure": g["pressure"][...],

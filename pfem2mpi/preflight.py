@@ -66,6 +66,9 @@ def describe(case, ranks):
     require_finite(COMM_SELF, v0, gm.points, np.arange(len(gm.points)), src, "initial.velocity",
                    (ex, ey), 0.0)
     u0 = float(np.hypot(*v0.T).max())
+    ep = case["initial"]["pressure"]
+    require_finite(COMM_SELF, evaluate(ep, x, y, 0.0), gm.points, np.arange(len(gm.points)), src,
+                   "initial.pressure", (ep,), 0.0)
     fc = case["forces"]
     U = max(u0, u_bnd, fc["reference_velocity"] if fc["boundaries"] else 0.0)
     t = case["time"]

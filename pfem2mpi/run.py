@@ -95,11 +95,15 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None)
     solver = Solver(mesh, case)
     try:
-        return march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
-                     ck_path if restart is not None else None,
-                     ck_attrs if restart is not None else None, max_wall_time)
-    finally:
+        summary = march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
+                        ck_path if restart is not None else None,
+                        ck_attrs if restart is not None else None, max_wall_time)
+    except RunError:            # raised on every rank together: the clean-up is collective too
         solver.ops.destroy()
+        raise
+    # (any other exception is one rank's: it aborts the job, with no collective clean-up)
+    solver.ops.destroy()
+    return summary
 
 
 def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,

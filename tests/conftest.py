@@ -41,23 +41,10 @@ def dfg_gm(mesh_dir):
     return global_mesh(mesh_dir, "dfg", size=0.05)
 
 
-def _silent_exit(r):
-    """The unexplained start-up failure seen on this VM (about 1 in 100 runs): mpirun reports
-    that rank 0 exited with status 1, and nothing else was printed (no traceback, no pfem2mpi
-    message); the run directory is left empty, so rank 0 died between creating it and writing
-    case.toml (numba warm-up, mesh, partition, solver set-up).  Never seen under strace; see
-    the README's Known limitations.  A rank killed by a signal (the SIGKILL test) reports
-    "exited on signal", not this."""
-    return (r.returncode == 1 and "exited with non-zero status" in r.stderr
-            and "Exit code:    1" in r.stderr and "Traceback" not in r.stderr
-            and "pfem2mpi" not in r.stderr and "pfem2mpi" not in r.stdout)
-
-
 def mpirun(nranks, args, timeout=600, env=None, script=None):
     """Run `python -m pfem2mpi args` (or `python script args`) on nranks MPI ranks; returns the
     CompletedProcess.  PFEM2MPI_TEST_EXE replaces the Python executable (e.g. a wrapper that runs
-    rank 0 under strace).  A silent start-up failure (_silent_exit) is retried once, with a
-    warning, so that it does not hide what the test checks."""
+    rank 0 under strace).  Nothing is retried: a failed run is a failed test."""
     e = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
              OMPI_MCA_rmaps_base_oversubscribe="1")
     e.setdefault("PYTHONPATH", ROOT)
@@ -65,10 +52,4 @@ def mpirun(nranks, args, timeout=600, env=None, script=None):
     run = [str(script)] if script else ["-m", "pfem2mpi"]
     exe = os.environ.get("PFEM2MPI_TEST_EXE", sys.executable)
     cmd = ["mpirun", "-n", str(nranks), "--oversubscribe", exe] + run + args
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)
-    if _silent_exit(r):
-        import warnings
-        warnings.warn(f"silent exit 1 of rank 0, retried once: {' '.join(cmd)}; its stdout: "
-                      f"{r.stdout[-500:]!r}")
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)
-    return r
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=e, cwd=ROOT)

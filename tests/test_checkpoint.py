@@ -276,3 +276,16 @@ def test_exact_continuation_trapezoidal(base):
     fa, fb = read_fields(ref), read_fields(cont)
     for k in ("velocity", "pressure"):
         assert np.array_equal(fa[k], fb[k]), k
+
+
+def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
+    """A case written before mesh.max_cells, initial.pressure and solver.viscous existed still
+    matches the same case now (the absent keys count as their defaults)."""
+    from pfem2mpi.checkpoint import case_differences
+    from pfem2mpi.config import load_case
+    new = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"))
+    old = json.loads(json.dumps(new))
+    del old["mesh"]["max_cells"], old["initial"]["pressure"], old["solver"]["viscous"]
+    assert case_differences(old, new) == []
+    new["solver"]["viscous"] = "mesh"                  # a changed value still counts
+    assert case_differences(old, new) == ["solver.viscous: 'path' in the checkpoint, 'mesh' now"]

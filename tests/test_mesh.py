@@ -161,3 +161,38 @@ def test_cell_work_follows_a_given_velocity(dfg_gm):
     assert np.array_equal(w[right, 1], expect[right])
     uniform = cell_work(gm, case)            # no velocity: the largest speed everywhere
     assert uniform[left, 1].sum() > w[left, 1].sum()
+
+
+GEO = """Point(1) = {0,0,0,SIZE}; Point(2) = {1,0,0,SIZE}; Point(3) = {1,1,0,SIZE};
+Point(4) = {0,1,0,SIZE}; Line(1) = {1,2}; Line(2) = {2,3}; Line(3) = {3,4}; Line(4) = {4,1};
+Curve Loop(1) = {1,2,3,4}; Plane Surface(1) = {1};
+Physical Curve("walls") = {1,2,3,4}; Physical Surface("fluid") = {1};
+"""
+
+
+@pytest.mark.parametrize("extra, size, cells", [
+    ("Transfinite Curve{1,2,3,4} = 41; Transfinite Surface{1};\n", 1.0, 3200),  # 40 x 40 x 2
+    ("Mesh 2;\n", 0.02, None),                 # meshed by the file itself
+    ("", 0.02, None)])
+def test_geo_files_are_counted_right_before_meshing(tmp_path, extra, size, cells):
+    """A .geo mesh is estimated before it is made (mesh.max_cells); transfinite and self-meshed
+    files, whose count does not follow gmsh's size factor, are not refused."""
+    path = tmp_path / "m.geo"
+    path.write_text(GEO.replace("SIZE", str(size)) + extra)
+    gm = read_gmsh(str(path), 1.0, 5_000_000)
+    if cells is not None:
+        assert len(gm.cells) == cells
+    else:
+        assert 4000 < len(gm.cells) < 8000        # about 2 / (0.433 * 0.02^2) = 5,800
+    with pytest.raises(RunError, match="more than mesh.max_cells = 100"):
+        read_gmsh(str(path), 1.0, 100)
+
+
+def test_a_geo_file_with_a_size_typo_is_refused_in_seconds(tmp_path):
+    import time
+    path = tmp_path / "m.geo"
+    path.write_text(GEO.replace("SIZE", "1e-5"))
+    t0 = time.perf_counter()
+    with pytest.raises(RunError, match=r"would have about 2\.\d+e\+10 triangles"):
+        read_gmsh(str(path), 1.0, 5_000_000)
+    assert time.perf_counter() - t0 < 10.0        # measured 0.3 s
