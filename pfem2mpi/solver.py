@@ -300,27 +300,42 @@ class Solver:
 
     # ------------------------------------------------------------------ the step
     def step(self, s):
-        mesh, ops, bc, T = self.mesh, self.ops, self.bc, self.timer
-        dt, rho, theta = self.dt, self.rho, self.theta
-        t1 = s.t + dt
-        VD0 = bc.velocity(mesh, s.t)
-        VD1 = bc.velocity(mesh, t1)
+        """Advance the state s by one step (stages I to X); returns V^n (for the forces)."""
+        t1 = s.t + self.dt
+        VD0 = self.bc.velocity(self.mesh, s.t)
+        VD1 = self.bc.velocity(self.mesh, t1)
         if self.bc_unsteady:        # values at t = 0 were checked in setup_bc
-            bc.check_velocity(self.comm, mesh, VD1, t1)
+            self.bc.check_velocity(self.comm, self.mesh, VD1, t1)
+        Vs, As = self.acceleration(s, VD0, VD1)
+        self.streamlines(s, Vs, As)
+        self.projection(s, Vs, As, VD1)
+        self.viscous(s, VD1)
+        self.pressure(s, t1)
+        V0 = self.correction(s, VD1)
+        with self.timer("reseed"):
+            added, deleted = P.reseed(self.mesh, s.parts, self.pc["min_per_subelement"],
+                                      self.pc["max_per_subelement"], s.step + 1, s.V.a)
+            s.seeded += self.comm.allreduce(added, op=MPI.SUM)
+            s.deleted += self.comm.allreduce(deleted, op=MPI.SUM)
+        s.t = t1
+        s.step += 1
+        return V0
 
-        with T("I_acceleration"):
+    def acceleration(self, s, VD0, VD1):
+        """I: the nodal acceleration A and the projected pressure gradient Pi = M_L^-1 G p^n;
+        returns the fields the particles follow: V^n and a^n, or extrapolated to t^{n+1/2}."""
+        mesh, ops, bc, dt, rho = self.mesh, self.ops, self.bc, self.dt, self.rho
+        with self.timer("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
             ops.K.mult(s.V.vec, self.KV)                      # K V
             w = 1.0 if self.pressure_gradient == "path" else 0.0   # p^n along the path or not
             wv = 1.0 if self.viscous_on_path else 0.0              # K V^n along the path or not
             with self.KV as kv:
-                self.A.own[:] = -(wv * kv.reshape(-1, 2) + w * self.Pi.own) / (rho * self.ops.ml[:, None])
-            self.Pi.own[:] /= self.ops.ml[:, None]
+                self.A.own[:] = -(wv * kv.reshape(-1, 2) + w * self.Pi.own) / (rho * ops.ml[:, None])
+            self.Pi.own[:] /= ops.ml[:, None]
             self.Pi.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
             self.A.update()
-
-        # fields the particles follow: V^n and a^n, or extrapolated to t^{n+1/2}
         e = self.extrapolation
         if e and s.V_prev is not None:
             Vs = (1.0 + e) * s.V.a - e * s.V_prev
@@ -328,15 +343,20 @@ class Solver:
         else:
             Vs, As = s.V.a, self.A.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
+        return Vs, As
 
-        parts = s.parts
+    def streamlines(self, s, Vs, As):
+        """II: (trapezoidal: the departure half of grad p^n first) the particles follow Vs with
+        sub-steps, integrating As along the same path (X-IVAS), migrating between ranks; those
+        that leave through an open boundary are removed and counted."""
+        mesh, parts, dt = self.mesh, s.parts, self.dt
         if self.pressure_gradient == "trapezoidal":
-            with T("I_acceleration"):      # departure half of grad p^n (zero at Dirichlet nodes,
-                dv = np.empty_like(parts.v)  # whose known acceleration A carries it)
+            with self.timer("I_acceleration"):   # departure half of grad p^n (zero at Dirichlet
+                dv = np.empty_like(parts.v)      # nodes, whose known acceleration A carries it)
                 P.interpolate(self.grad_free * self.Pi.a, parts.x, parts.cell, mesh.cells,
                               mesh.bary, dv)
-                parts.v -= (self.w_departure * dt / rho) * dv
-        with T("II_streamlines"):
+                parts.v -= (self.w_departure * dt / self.rho) * dv
+        with self.timer("II_streamlines"):
             P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
                        parts.nsub, parts.dts)
@@ -345,7 +365,7 @@ class Solver:
             def integrate(pp):
                 taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
                                        As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                                       bc.edge_kind, mesh.n_own_cells)
+                                       self.bc.edge_kind, mesh.n_own_cells)
                 self.counters.substeps += taken
                 self.counters.overruns += over
 
@@ -358,7 +378,10 @@ class Solver:
                 parts.sort()      # memory locality for the kernels; results do not depend on it
         self.counters.seconds["II_migration"] = self.migrator.seconds
 
-        with T("III_projection"):
+    def projection(self, s, Vs, As, VD1):
+        """III: the particle increments v_p - V^n(x_p) projected to the nodes: dVhh."""
+        mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
+        with self.timer("III_projection"):
             Vn_at = np.empty_like(parts.v)
             P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, Vn_at)
             fallback = dt * self.A.a
@@ -385,7 +408,11 @@ class Solver:
             self.dVhh.update()
             self.counters.empty_nodes += len(empty)
 
-        with T("IV_viscous"):
+    def viscous(self, s, VD1):
+        """IV: [rho M + theta dt K] dV = rho M dVhh (- dt K V^n for solver.viscous = "mesh");
+        V~ = V^n + dV."""
+        ops, bc, dt = self.ops, self.bc, self.dt
+        with self.timer("IV_viscous"):
             # fixed values of the increment: V_D(t^{n+1}) - V^n at Dirichlet dofs
             fixv = self.work2
             fixv.a[:] = 0.0
@@ -402,7 +429,11 @@ class Solver:
             self.Vt.own[:] = s.V.own + self.dV.own
             self.Vt.update()
 
-        with T("V_pressure"):
+    def pressure(self, s, t1):
+        """V: [theta dt L + S] dp = -rho C V~ - S p^n + S_Pi Pi^n, dp = p_D - p^n at pressure
+        nodes."""
+        mesh, ops, bc = self.mesh, self.ops, self.bc
+        with self.timer("V_pressure"):
             fixp = self.dp
             fixp.a[:] = 0.0
             pD1 = bc.pressure(mesh, t1)
@@ -410,7 +441,7 @@ class Solver:
                 bc.check_pressure(self.comm, mesh, pD1, t1)
             fixp.a[bc.p_nodes, 0] = pD1 - s.p.a[bc.p_nodes, 0]
             ops.C.mult(self.Vt.vec, self.rhs_p)
-            self.rhs_p.scale(-rho)
+            self.rhs_p.scale(-self.rho)
             ops.S.mult(s.p.vec, self.fix_p)
             self.rhs_p.axpy(-1.0, self.fix_p)
             ops.S_Pi.multAdd(self.Pi.vec, self.rhs_p, self.rhs_p)
@@ -423,11 +454,16 @@ class Solver:
             check_solve(ops.ksp_p, "pressure (p_)", s.step + 1)
             self.dp.update()
 
-        with T("VI_IX_correction"):
-            ops.G.mult(self.dp.vec, self.dPi.vec)
+    def correction(self, s, VD1):
+        """VI-IX: V^{n+1} = V~ - theta dt / rho M_L^-1 G dp (Dirichlet values re-imposed), the
+        particles get the nodal change since the projection (FLIP, with the PIC blend), p += dp.
+        Returns V^n."""
+        mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
+        with self.timer("VI_IX_correction"):
+            self.ops.G.mult(self.dp.vec, self.dPi.vec)
             self.dPi.own[:] /= self.ops.ml[:, None]
             V0 = s.V.a.copy()
-            s.V.own[:] = self.Vt.own - theta * dt / rho * self.dPi.own
+            s.V.own[:] = self.Vt.own - self.theta * dt / rho * self.dPi.own
             s.V.a[bc.vel_nodes[self.vn_own]] = VD1[self.vn_own]
             s.V.update()
             # particle correction: the nodal change since the projection
@@ -444,15 +480,6 @@ class Solver:
                 parts.v += alpha * dv
             s.p.own[:] += self.dp.own
             s.p.update()
-
-        with T("reseed"):
-            added, deleted = P.reseed(mesh, parts, self.pc["min_per_subelement"],
-                                      self.pc["max_per_subelement"], s.step + 1, s.V.a)
-            s.seeded += self.comm.allreduce(added, op=MPI.SUM)
-            s.deleted += self.comm.allreduce(deleted, op=MPI.SUM)
-
-        s.t = t1
-        s.step += 1
         return V0
 
     # ------------------------------------------------------------------ diagnostics
