@@ -243,6 +243,25 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
             lg.close()
 
     loop_time = time.perf_counter() - loop0
+    summary = summarise(comm, case, mesh, solver, s, history, (cfl_max, cfl_hist),
+                        (wall0, loop_time), first_step, substeps0,
+                        ck_path if restart is not None else None, stopped)
+    if comm.rank == 0:
+        io.write_summary(out_dir, summary)
+        if case["output"]["plot"] and bodies:
+            io.plot_forces(out_dir, {b: logs[f"forces_{b}"] for b in bodies})
+    say(report(summary))
+    return summary
+
+
+def summarise(comm, case, mesh, solver, s, history, cfl, times, first_step, substeps0,
+              restarted_from, stopped):
+    """The run's summary (summary.json), the same on every rank (collective): sizes, steps,
+    CFL, timings per stage, particle balance and counters, per-rank load, force statistics."""
+    fc = case["forces"]
+    dt = solver.dt
+    cfl_max, cfl_hist = cfl
+    wall0, loop_time = times
     stats = {b: statistics([h[0] for h in hist], [h[1] for h in hist], [h[2] for h in hist],
                            fc["average_from"], fc["reference_velocity"], fc["reference_length"],
                            fc["smooth_time"] or None)
@@ -256,7 +275,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
         "cfl_max": cfl_max, "cfl_mean": float(np.mean(cfl_hist)) if cfl_hist else 0.0,
         "wall_time": time.perf_counter() - wall0, "loop_time": loop_time,
         "seconds_per_step": loop_time / max(s.step - first_step, 1),
-        "first_step": first_step, "restarted_from": ck_path if restart is not None else None,
+        "first_step": first_step, "restarted_from": restarted_from,
         "stopped": stopped,
         "seconds_per_stage": secs,
         "particle_balance": {"seeded": s.seeded, "outflow": s.outflow, "deleted": s.deleted,
@@ -280,11 +299,6 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     summary["substeps_per_second_per_core"] = (   # this run's sub-steps over this run's seconds
         comm.allreduce(c.substeps - substeps0, op=MPI.SUM)
         / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
-    if comm.rank == 0:
-        io.write_summary(out_dir, summary)
-        if case["output"]["plot"] and bodies:
-            io.plot_forces(out_dir, {b: logs[f"forces_{b}"] for b in bodies})
-    say(report(summary))
     return summary
 
 
