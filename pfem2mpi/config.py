@@ -52,6 +52,8 @@ SCHEMA = {
         "streamline_extrapolation": (float, 0.5),  # particles follow V^n + e (V^n - V^{n-1}); 0: paper
         "pressure_gradient": (str, "trapezoidal"),  # where grad p^n acts: "trapezoidal" (half at the
                                                     # departure, half at the arrival) or "path" (paper)
+        "blend_cfl": (list, [2.0, 4.0]),             # "blend": path rule up to the first local
+                                                    # CFL, trapezoidal from the second
         "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e
                                                     # (arrival); e > 0 damps the kl = pi mode
         "viscous": (str, "path"),           # K V^n: "path" (the paper: in a^n along the
@@ -220,9 +222,14 @@ def validate(raw, source="<case>"):
     if case["solver"]["viscous"] not in ("path", "mesh"):
         raise CaseError(f"{source}: solver.viscous = {case['solver']['viscous']!r}: "
                         "expected 'path' or 'mesh'")
-    if case["solver"]["pressure_gradient"] not in ("trapezoidal", "path"):
+    if case["solver"]["pressure_gradient"] not in ("trapezoidal", "path", "blend"):
         raise CaseError(f"{source}: solver.pressure_gradient = {case['solver']['pressure_gradient']!r}: "
-                        "expected 'trapezoidal' or 'path'")
+                        "expected 'trapezoidal', 'path' or 'blend'")
+    bcfl = case["solver"]["blend_cfl"]
+    if (len(bcfl) != 2 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in bcfl)
+            or not 0 <= bcfl[0] < bcfl[1]):
+        raise CaseError(f"{source}: solver.blend_cfl = {bcfl!r}: expected two CFL numbers "
+                        "0 <= low < high")
     if not 0 <= case["solver"]["pressure_offcentring"] <= 0.5:
         raise CaseError(f"{source}: solver.pressure_offcentring = "
                         f"{case['solver']['pressure_offcentring']}: must be in [0, 1/2]")

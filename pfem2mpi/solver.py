@@ -260,6 +260,11 @@ class Solver:
         self.arrival_kick = np.zeros((len(mesh.points), 2))  # the arrival half, for step VII
         self.dp = Nodal(mesh, 1)
         self.work2 = Nodal(mesh, 2)
+        self.blend = self.pressure_gradient == "blend"
+        if self.blend:
+            self.Ap = np.zeros((len(mesh.points), 2))
+            self.blend_cfl = case["solver"]["blend_cfl"]
+        self.node_alpha = np.ones(len(mesh.points))
         self.rhs_v = self.ops.K.createVecLeft()
         self.KV = self.ops.K.createVecLeft()
         self.viscous_on_path = case["solver"]["viscous"] == "path"
@@ -336,6 +341,8 @@ class Solver:
             self.Pi.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
             self.A.update()
+            if self.blend:      # the pressure part, integrated along the path with weight alpha
+                self.Ap[:] = -self.grad_free * self.Pi.a / rho
         e = self.extrapolation
         if e and s.V_prev is not None:
             Vs = (1.0 + e) * s.V.a - e * s.V_prev
@@ -343,6 +350,9 @@ class Solver:
         else:
             Vs, As = s.V.a, self.A.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
+        if self.blend:
+            self.path_weight(Vs)
+            As = As + self.node_alpha[:, None] * self.Ap
         return Vs, As
 
     def streamlines(self, s, Vs, As):
@@ -350,10 +360,11 @@ class Solver:
         sub-steps, integrating As along the same path (X-IVAS), migrating between ranks; those
         that leave through an open boundary are removed and counted."""
         mesh, parts, dt = self.mesh, s.parts, self.dt
-        if self.pressure_gradient == "trapezoidal":
+        if self.pressure_gradient in ("trapezoidal", "blend"):
             with self.timer("I_acceleration"):   # departure half of grad p^n (zero at Dirichlet
                 dv = np.empty_like(parts.v)      # nodes, whose known acceleration A carries it)
-                P.interpolate(self.grad_free * self.Pi.a, parts.x, parts.cell, mesh.cells,
+                share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
+                P.interpolate(share * self.grad_free * self.Pi.a, parts.x, parts.cell, mesh.cells,
                               mesh.bary, dv)
                 parts.v -= (self.w_departure * dt / self.rho) * dv
         with self.timer("II_streamlines"):
@@ -378,6 +389,16 @@ class Solver:
                 parts.sort()      # memory locality for the kernels; results do not depend on it
         self.counters.seconds["II_migration"] = self.migrator.seconds
 
+    def path_weight(self, Vs):
+        """"blend": per node, the weight of the path integral of grad p^n against the
+        trapezoidal rule: 1 up to a local CFL |V| dt / h of blend_cfl[0], 0 from blend_cfl[1]
+        on, linear between (the path rule where it is accurate and stable, the trapezoid where
+        it grows waves: see the module docstring).  The particles integrate alpha (-Pi / rho)
+        along their paths and get (1 - alpha) of each trapezoidal half."""
+        c0, c1 = self.blend_cfl
+        node_cfl = np.linalg.norm(Vs, axis=1) * self.dt / self.node_h
+        self.node_alpha = np.clip((c1 - node_cfl) / (c1 - c0), 0.0, 1.0)
+
     def projection(self, s, Vs, As, VD1):
         """III: the particle increments v_p - V^n(x_p) projected to the nodes: dVhh."""
         mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
@@ -392,12 +413,13 @@ class Solver:
                 empty, self.node_cell, Vs, As, dt, self.pc["substep_courant"],
                 self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,
                 bc.edge_kind, self.node_h, self.dVhh.a)
-            if self.pressure_gradient == "trapezoidal":
+            if self.pressure_gradient in ("trapezoidal", "blend"):
                 # the arrival half of grad p^n, at the nodes; a node no particle reached takes
                 # its departure half at the node too (the backtracked path is not stored)
-                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * self.Pi.a
+                share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
+                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * share * self.Pi.a
                 self.dVhh.a[:] += self.arrival_kick
-                self.dVhh.a[empty] -= (self.w_departure * dt / rho) * self.Pi.a[empty]
+                self.dVhh.a[empty] -= (self.w_departure * dt / rho) * (share * self.Pi.a)[empty]
             # at velocity-boundary nodes the increment is known; the projection's value there
             # (a fit over a one-sided shadow region) reached the interior through the mass
             # matrix of IV and the particle correction VII (Kovasznay flow, h = 0.05: single
@@ -468,7 +490,7 @@ class Solver:
             s.V.update()
             # particle correction: the nodal change since the projection
             self.corr.a[:] = s.V.a - (V0 + self.dVhh.a)
-            if self.pressure_gradient == "trapezoidal":
+            if self.pressure_gradient in ("trapezoidal", "blend"):
                 self.corr.a[:] += self.arrival_kick   # the particles did not get the arrival half yet
             dv = np.empty_like(parts.v)
             P.interpolate(self.corr.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
