@@ -48,6 +48,10 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   lumped C M_L^-1 G acts on all of p instead of on dp).  Measured on DFG 2D-2 at dt 0.005
   (max CFL 3.4): c_D max 3.283, c_L max 1.094, St 0.301 (path: 3.243, 1.060, 0.302); stable on
   the Re 1000 mesh at dt 0.025.
+- "blend": per node, the path rule with weight alpha = 1 up to a local CFL of blend_cfl[0]
+  and 0 from blend_cfl[1] on (linear between), the trapezoidal halves with 1 - alpha: measured
+  as accurate as "path" on DFG 2D-2 at dt 0.005 (c_L max 1.043 / 1.060) and as stable as
+  "trapezoidal" on the Re 1000 mesh (to t = 20); see the README.
 The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
 MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """
@@ -262,7 +266,6 @@ class Solver:
         self.work2 = Nodal(mesh, 2)
         self.blend = self.pressure_gradient == "blend"
         if self.blend:
-            self.Ap = np.zeros((len(mesh.points), 2))
             self.blend_cfl = case["solver"]["blend_cfl"]
         self.node_alpha = np.ones(len(mesh.points))
         self.rhs_v = self.ops.K.createVecLeft()
@@ -330,10 +333,17 @@ class Solver:
         """I: the nodal acceleration A and the projected pressure gradient Pi = M_L^-1 G p^n;
         returns the fields the particles follow: V^n and a^n, or extrapolated to t^{n+1/2}."""
         mesh, ops, bc, dt, rho = self.mesh, self.ops, self.bc, self.dt, self.rho
+        e = self.extrapolation
+        extrapolate = e and s.V_prev is not None
+        Vs = (1.0 + e) * s.V.a - e * s.V_prev if extrapolate else s.V.a
         with self.timer("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
             ops.K.mult(s.V.vec, self.KV)                      # K V
-            w = 1.0 if self.pressure_gradient == "path" else 0.0   # p^n along the path or not
+            if self.blend:          # p^n along the path with the weight alpha of each node
+                self.path_weight(Vs)
+                w = self.node_alpha[:mesh.n_own_nodes, None]
+            else:                   # p^n along the path or not
+                w = 1.0 if self.pressure_gradient == "path" else 0.0
             wv = 1.0 if self.viscous_on_path else 0.0              # K V^n along the path or not
             with self.KV as kv:
                 self.A.own[:] = -(wv * kv.reshape(-1, 2) + w * self.Pi.own) / (rho * ops.ml[:, None])
@@ -341,18 +351,8 @@ class Solver:
             self.Pi.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
             self.A.update()
-            if self.blend:      # the pressure part, integrated along the path with weight alpha
-                self.Ap[:] = -self.grad_free * self.Pi.a / rho
-        e = self.extrapolation
-        if e and s.V_prev is not None:
-            Vs = (1.0 + e) * s.V.a - e * s.V_prev
-            As = (1.0 + e) * self.A.a - e * s.A_prev
-        else:
-            Vs, As = s.V.a, self.A.a
+        As = (1.0 + e) * self.A.a - e * s.A_prev if extrapolate else self.A.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
-        if self.blend:
-            self.path_weight(Vs)
-            As = As + self.node_alpha[:, None] * self.Ap
         return Vs, As
 
     def streamlines(self, s, Vs, As):
@@ -394,7 +394,7 @@ class Solver:
         trapezoidal rule: 1 up to a local CFL |V| dt / h of blend_cfl[0], 0 from blend_cfl[1]
         on, linear between (the path rule where it is accurate and stable, the trapezoid where
         it grows waves: see the module docstring).  The particles integrate alpha (-Pi / rho)
-        along their paths and get (1 - alpha) of each trapezoidal half."""
+        along their paths (inside A) and get (1 - alpha) of each trapezoidal half."""
         c0, c1 = self.blend_cfl
         node_cfl = np.linalg.norm(Vs, axis=1) * self.dt / self.node_h
         self.node_alpha = np.clip((c1 - node_cfl) / (c1 - c0), 0.0, 1.0)
