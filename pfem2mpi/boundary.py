@@ -14,7 +14,7 @@ from mpi4py import MPI
 
 from .expr import evaluate, variables
 from .mesh import OPEN, WALL
-from .parallel import RunError
+from .parallel import RunError, raise_first
 
 
 @dataclass
@@ -93,14 +93,6 @@ def _not_finite(source, key, expr, point, t):
     at = ", ".join(f"{v:.6g}" for v in point)
     names = ", ".join("xyz"[:len(point)])
     return f"{source}: {key} = {expr!r} is not finite at ({names}) = ({at}) at t = {t:g}"
-
-
-def raise_first(comm, first):
-    """Collective: `first` is None or (mesh node id, message) on each rank; if any rank has one,
-    RunError on every rank with the message of the smallest id (the same whatever the ranks)."""
-    got = [f for f in comm.allgather(first) if f is not None]
-    if got:
-        raise RunError(min(got)[1])
 
 
 def require_finite(comm, values, points, ids, source, key, exprs, t):

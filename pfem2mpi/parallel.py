@@ -42,6 +42,15 @@ def check_all(comm, ok, message):
         raise RunError(bad[0])
 
 
+def raise_first(comm, first):
+    """Collective, like check_all but independent of the rank count: `first` is None or
+    (mesh id, message) on each rank; if any rank has one, every rank raises RunError with the
+    message of the smallest id."""
+    got = [f for f in comm.allgather(first) if f is not None]
+    if got:
+        raise RunError(min(got)[1])
+
+
 def ghost_vec(comm, n_own, n_global, ghosts, bs=1):
     """A PETSc ghosted vector: local form = owned entries then the ghost nodes (block size bs)."""
     return PETSc.Vec().createGhost(ghosts, size=(n_own * bs, n_global * bs), bsize=bs, comm=comm)

@@ -51,7 +51,7 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
 - "blend": per node, the path rule with weight alpha = 1 up to a local CFL of blend_cfl[0]
   and 0 from blend_cfl[1] on (linear between), the trapezoidal halves with 1 - alpha: measured
   as accurate as "path" on DFG 2D-2 at dt 0.005 (c_L max 1.043 / 1.060) and as stable as
-  "trapezoidal" on the Re 1000 mesh (to t = 20); see the README.
+  "trapezoidal" on the Re 1000 mesh (100 time units at max CFL 13-14); see the README.
 The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
 MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """

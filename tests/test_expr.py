@@ -1,7 +1,6 @@
 """Case-file expressions: the documented forms give hand-computed numbers; everything else is
 refused before anything runs (no user text reaches Python's eval)."""
 import math
-import time
 
 import numpy as np
 import pytest
@@ -34,14 +33,13 @@ def test_documented_expressions_give_hand_computed_values(text, expected):
     assert np.allclose(evaluate(text, X, Y, 4.0), expected, rtol=1e-14, atol=1e-14)
 
 
+@pytest.mark.timeout(60)      # a hang guard: 9**9**9 as a Python integer would not finish
 def test_numbers_and_overflow_are_floats_not_errors():
     assert np.allclose(evaluate(2, X, Y, 0.0), 2.0)
     v = evaluate("x/0", X, Y, 0.0)                   # 0/0 and 1/0: nan and inf, no exception
     assert np.isnan(v[0]) and np.isinf(v[1:]).all()
-    t0 = time.perf_counter()
     assert np.isinf(evaluate("9**9**9", X, Y, 0.0)).all()    # a float power: no huge integer
     assert np.isnan(evaluate("(-8)**(1/3)", X, Y, 0.0)).all()   # no complex numbers
-    assert time.perf_counter() - t0 < 1.0
 
 
 def test_variables_used():

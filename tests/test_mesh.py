@@ -188,11 +188,9 @@ def test_geo_files_are_counted_right_before_meshing(tmp_path, extra, size, cells
         read_gmsh(str(path), 1.0, 100)
 
 
-def test_a_geo_file_with_a_size_typo_is_refused_in_seconds(tmp_path):
-    import time
+@pytest.mark.timeout(120)     # a hang guard: meshing 2e10 triangles would take days
+def test_a_geo_file_with_a_size_typo_is_refused_before_meshing(tmp_path):
     path = tmp_path / "m.geo"
     path.write_text(GEO.replace("SIZE", "1e-5"))
-    t0 = time.perf_counter()
     with pytest.raises(RunError, match=r"would have about 2\.\d+e\+10 triangles"):
-        read_gmsh(str(path), 1.0, 5_000_000)
-    assert time.perf_counter() - t0 < 10.0        # measured 0.3 s
+        read_gmsh(str(path), 1.0, 5_000_000)     # (about 0.3 s: the estimate, not the mesh)

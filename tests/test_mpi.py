@@ -19,7 +19,8 @@ COARSE = ["--set", "mesh.params.size=0.04", "--set", "mesh.params.cylinder_size=
 # at dt 0.02, max CFL about 4
 CASES = {"dfg_2d1": [], "dfg_2d2": ["--set", "time.dt=0.01"],
          "dfg_2d2 trapezoidal": ["--set", "time.dt=0.02", "--set", "solver.pressure_gradient='trapezoidal'"],
-         "dfg_2d2 blend": ["--set", "time.dt=0.02", "--set", "solver.pressure_gradient='blend'"]}
+         "dfg_2d2 blend": ["--set", "time.dt=0.02", "--set", "solver.pressure_gradient='blend'"],
+         "dfg_2d2 viscous on the mesh": ["--set", "time.dt=0.01", "--set", "solver.viscous='mesh'"]}
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
