@@ -57,3 +57,19 @@ def test_dt_study_script_launches_its_runs(tmp_path):
     assert "| 0.02 |" in table
     cfl = float(table.split("| 0.02 |")[1].split("|")[0])
     assert 0.0 < cfl < 40.0
+
+
+@pytest.mark.mpi
+def test_soak_script_counts_runs_and_killed_runs(tmp_path):
+    """jobs/soak.py with its wrappers (direct per-rank stderr, phase log) and a SIGKILLed run: the
+    count line says every counted run passed (a failure here is a start-up bug, never retried)."""
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", PFEM2MPI_CACHE=str(tmp_path / "cache"))
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "soak.py"), "--runs", "3",
+                        "--ranks", "1", "2", "--kill-every", "2", "--kill-after", "0.5", "1.0",
+                        "--direct-stderr", "--phase-log", "--seed", "1",
+                        "--keep", str(tmp_path / "keep")],
+                       capture_output=True, text=True, timeout=600, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    last = r.stdout.strip().splitlines()[-1]
+    assert last.startswith("soak: 0 failures of 3 runs (") and "killed runs" in last, last
