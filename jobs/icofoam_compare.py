@@ -90,7 +90,7 @@ def polymesh(gm, dz, out):
     back triangles.  Face normals point from owner to neighbour, or out of the domain."""
     from pfem2mpi.mesh import EDGE, neighbours
     N, Nc = len(gm.points), len(gm.cells)
-    nbr, ekey = neighbours(gm.cells, N)
+    nbr, faces = neighbours(gm.cells, N)
     c, k = np.nonzero(nbr >= 0)
     d = nbr[c, k]
     keep = c < d                              # each interior edge once, owned by the lower cell
@@ -103,14 +103,13 @@ def polymesh(gm, dz, out):
     patches = []
     start = len(c)
     # boundary edges: find the cell and local edge of each
-    n = N
     bkeys = {}
     cb, kb = np.nonzero(nbr < 0)
     for ci, ki in zip(cb, kb):
-        bkeys[int(ekey[ci, ki])] = (ci, ki)
+        bkeys[tuple(faces[ci, ki])] = (ci, ki)
     for t, name in enumerate(gm.names):
         e = np.sort(gm.bedges[gm.btag == t], axis=1)
-        ck = np.array([bkeys[int(x[0] * n + x[1])] for x in e])
+        ck = np.array([bkeys[tuple(x)] for x in e])
         ci, ki = ck[:, 0], ck[:, 1]
         a, b = gm.cells[ci, (ki + 1) % 3], gm.cells[ci, (ki + 2) % 3]
         faces.append(np.stack([a, b, b + N, a + N], axis=1))

@@ -164,3 +164,8 @@ def evaluate(text, x, y, t, z=None):
     with np.errstate(all="ignore"):
         val = _value(tree, env)
     return np.broadcast_to(np.asarray(val, dtype=float), shape).copy()
+
+
+def evaluate_at(text, points, t):
+    """evaluate() at the points (n, d) of a 2D or 3D mesh (z = 0 in 2D)."""
+    return evaluate(text, points[:, 0], points[:, 1], t, points[:, 2] if points.shape[1] > 2 else None)

@@ -18,34 +18,40 @@ import ctypes
 import ctypes.util
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from . import simplex
 from .parallel import RunError, on_root
 
-# edge k of a triangle is the one opposite vertex k
-EDGE = np.array([[1, 2], [2, 0], [0, 1]])
-WALL, OPEN = 0, 1                # boundary edge kinds for particles: clamp, or leave (outflow)
+# (the names say "edge" for what is a boundary facet: an edge of a triangle, a face of a tetrahedron)
+EDGE = simplex.FACES[2]          # edge k of a triangle is the one opposite vertex k
+WALL, OPEN = 0, 1                # boundary facet kinds for particles: clamp, or leave (outflow)
 INTERIOR, HALO = -1, -2          # entries of `nbr` that are not a local cell: see Mesh.nbr
 
 
 @dataclass
 class GlobalMesh:
-    points: np.ndarray      # (N, 2)
-    cells: np.ndarray       # (Nc, 3) int64, counter-clockwise
-    bedges: np.ndarray      # (Ne, 2) boundary edges (node ids)
+    points: np.ndarray      # (N, d)
+    cells: np.ndarray       # (Nc, d + 1) int64, positively oriented (simplex.py)
+    bedges: np.ndarray      # (Ne, d) boundary facets (edges in 2D, triangles in 3D; node ids)
     btag: np.ndarray        # (Ne,) index into names
     names: list             # boundary (physical group) names
+
+    @property
+    def dim(self):
+        return self.points.shape[1]
 
 
 @dataclass
 class Mesh:
     """Rank-local mesh; see the module docstring for the numbering."""
     comm: object
-    points: np.ndarray       # (nl, 2) local nodes
-    cells: np.ndarray        # (ncl, 3) local node indices
+    points: np.ndarray       # (nl, d) local nodes
+    cells: np.ndarray        # (ncl, d + 1) local node indices
     n_own_cells: int
     n_own_nodes: int
     cell_gid: np.ndarray     # (ncl,) mesh cell id
@@ -53,8 +59,8 @@ class Mesh:
     node_gid: np.ndarray     # (nl,) PETSc node number
     node_mid: np.ndarray     # (nl,) mesh (file) node id
     node_range: tuple
-    nbr: np.ndarray          # (ncl, 3) neighbour across edge k: local cell, -1 boundary, -2 off-rank
-    edge_bnd: np.ndarray     # (ncl, 3) boundary index of edge k, -1 if not a boundary edge
+    nbr: np.ndarray          # (ncl, d + 1) neighbour across facet k: local cell, -1 boundary, -2 off-rank
+    edge_bnd: np.ndarray     # (ncl, d + 1) boundary index of facet k, -1 if not on the boundary
     node_bnd: np.ndarray     # (nl,) int64 bit mask of the boundaries a node lies on
     names: list
     n_nodes: int             # global counts
@@ -62,12 +68,16 @@ class Mesh:
     neighbours: np.ndarray   # ranks sharing ghost cells with this one
     fingerprint: str
     # geometry, filled by `geometry()`
-    area: np.ndarray = None
-    grad: np.ndarray = None  # (ncl, 3, 2) gradients of the P1 shape functions
-    bary: np.ndarray = None  # (ncl, 3, 3) lambda_k = bary[c,k,0] + bary[c,k,1] x + bary[c,k,2] y
-    h: np.ndarray = None     # (ncl,) cell size sqrt(2 area)
+    area: np.ndarray = None  # (ncl,) cell measure: area of a triangle, volume of a tetrahedron
+    grad: np.ndarray = None  # (ncl, d + 1, d) gradients of the P1 shape functions
+    bary: np.ndarray = None  # (ncl, d + 1, d + 1) lambda_k = bary[c,k,0] + sum_a bary[c,k,1+a] x_a
+    h: np.ndarray = None     # (ncl,) cell size (d! measure)^(1/d) (simplex.py)
     dm: object = None        # the same partition as a distributed PETSc DMPlex (load_mesh)
     dm_cell: np.ndarray = None  # mesh (file) id of each DMPlex cell
+
+    @property
+    def dim(self):
+        return self.points.shape[1]
 
     @property
     def ghost_nodes(self):
@@ -113,89 +123,98 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
             raise RunError(f"mesh file {path!r} holds no nodes")
         index = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
         index[tags.astype(np.int64)] = np.arange(len(tags))
-        xy = coords.reshape(-1, 3)[:, :2]
+        # the dimension is the file's: tetrahedra make it 3D, else triangles 2D
+        d = 3 if len(gmsh.model.mesh.getElements(dim=3)[0]) else 2
+        xyz = coords.reshape(-1, 3)[:, :d]
+        cell_name, facet_name = simplex.CELL_NAME[d], simplex.FACET_NAME[d]
 
-        tri = []
-        for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=2)):
-            if etype != 2:
-                raise RunError(f"mesh {path!r}: only 3-node triangles are supported, found gmsh "
-                               f"element type {etype}")
-            tri.append(enodes.reshape(-1, 3))
-        if not tri:
-            raise RunError(f"mesh {path!r} holds no triangles")
-        cells = index[np.concatenate(tri).astype(np.int64)]
+        blocks = []
+        for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=d)):
+            if etype != simplex.GMSH_CELL[d]:
+                raise RunError(f"mesh {path!r}: only {d + 1}-node {cell_name}s are supported, found "
+                               f"gmsh element type {etype}")
+            blocks.append(enodes.reshape(-1, d + 1))
+        if not blocks:
+            raise RunError(f"mesh {path!r} holds no triangles or tetrahedra")
+        cells = index[np.concatenate(blocks).astype(np.int64)]
         if max_cells is not None and len(cells) > max_cells:
-            raise RunError(f"mesh {path!r} has {len(cells)} triangles, more than mesh.max_cells = "
+            raise RunError(f"mesh {path!r} has {len(cells)} {cell_name}s, more than mesh.max_cells = "
                            f"{max_cells} (raise mesh.max_cells to run it)")
 
+        group = "curve" if d == 2 else "surface"
         names, bedges, btag = [], [], []
-        for dim, ptag in gmsh.model.getPhysicalGroups(dim=1):
+        for dim, ptag in gmsh.model.getPhysicalGroups(dim=d - 1):
             name = gmsh.model.getPhysicalName(dim, ptag)
             if not name:
-                raise RunError(f"mesh {path!r}: physical curve group {ptag} has no name; "
+                raise RunError(f"mesh {path!r}: physical {group} group {ptag} has no name; "
                                "name every boundary group in gmsh")
             if name not in names:
                 names.append(name)
             for ent in gmsh.model.getEntitiesForPhysicalGroup(dim, ptag):
-                for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=1, tag=ent)):
-                    if etype != 1:
-                        raise RunError(f"mesh {path!r}: boundary elements must be 2-node lines")
-                    e = index[enodes.astype(np.int64)].reshape(-1, 2)
+                for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=d - 1, tag=ent)):
+                    if etype != simplex.GMSH_FACET[d]:
+                        raise RunError(f"mesh {path!r}: boundary elements must be {d}-node "
+                                       f"{'lines' if d == 2 else 'triangles'}")
+                    e = index[enodes.astype(np.int64)].reshape(-1, d)
                     bedges.append(e)
                     btag.append(np.full(len(e), names.index(name)))
         if not names:
-            raise RunError(f"mesh {path!r} has no named physical curve groups: the boundaries "
+            raise RunError(f"mesh {path!r} has no named physical {group} groups: the boundaries "
                            "must be named physical groups")
     finally:
         if own:
             gmsh.finalize()
 
-    # keep only the nodes that triangles use
+    # keep only the nodes that cells use
     used = np.unique(cells)
-    renum = np.full(len(xy), -1, dtype=np.int64)
+    renum = np.full(len(xyz), -1, dtype=np.int64)
     renum[used] = np.arange(len(used))
     bedges = renum[np.concatenate(bedges)]
     if (bedges < 0).any():
-        raise RunError(f"mesh {path!r}: boundary edges use nodes that no triangle uses")
-    return orient(GlobalMesh(xy[used].copy(), renum[cells], bedges, np.concatenate(btag), names), path)
+        raise RunError(f"mesh {path!r}: boundary {facet_name}s use nodes that no {cell_name} uses")
+    return orient(GlobalMesh(xyz[used].copy(), renum[cells], bedges, np.concatenate(btag), names), path)
 
 
 def orient(gm, where="mesh"):
-    """Make every triangle counter-clockwise; reject degenerate ones."""
-    p = gm.points[gm.cells]
-    a2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - \
-         (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
-    scale = np.ptp(gm.points, axis=0).max() ** 2
-    bad = np.abs(a2) <= 1e-14 * scale
+    """Make every cell positively oriented (simplex.py); reject degenerate ones."""
+    d = gm.dim
+    vol = simplex.signed_measure(gm.points[gm.cells])
+    scale = np.ptp(gm.points, axis=0).max() ** d
+    bad = np.abs(math.factorial(d) * vol) <= 1e-14 * scale
     if bad.any():
         c = int(np.flatnonzero(bad)[0])
-        raise RunError(f"{where}: {bad.sum()} degenerate (zero-area) triangle(s), first is cell {c} "
-                       f"(0-based, in file order) at {gm.points[gm.cells[c]].round(6).tolist()}")
-    neg = a2 < 0
-    gm.cells[neg] = gm.cells[neg][:, [0, 2, 1]]
+        raise RunError(f"{where}: {bad.sum()} degenerate (zero-{'area' if d == 2 else 'volume'}) "
+                       f"{simplex.CELL_NAME[d]}(s), first is cell {c} (0-based, in file order) at "
+                       f"{gm.points[gm.cells[c]].round(6).tolist()}")
+    neg = vol < 0
+    gm.cells[neg] = gm.cells[neg][:, [0, 2, 1] + list(range(3, d + 1))]
     check_folds(gm, where)
     return gm
 
 
 def check_folds(gm, where="mesh"):
-    """Reject inverted (folded) triangles: once every triangle is counter-clockwise, the two
-    triangles sharing an edge must lie on opposite sides of it.  (A clockwise triangle alone is
-    only a vertex ordering, which orient() fixes; an overlap is a broken mesh.)"""
+    """Reject inverted (folded) cells: once every cell is positively oriented, the two cells
+    sharing a facet must lie on opposite sides of it, i.e. cell c with its vertex k (opposite
+    the shared facet k) replaced by the other cell's far vertex must be negatively oriented.
+    (A negatively oriented cell alone is only a vertex ordering, which orient() fixes; an
+    overlap is a broken mesh.)"""
+    d = gm.dim
     nbr, _ = neighbours(gm.cells, len(gm.points))
     c, k = np.nonzero(nbr >= 0)
-    d = nbr[c, k]
-    a, b = gm.cells[c, (k + 1) % 3], gm.cells[c, (k + 2) % 3]     # edge a -> b, cell c on its left
-    other = gm.cells[d].sum(axis=1) - a - b                        # d's vertex off the edge
-    pa, pb, po = gm.points[a], gm.points[b], gm.points[other]
-    side = (pb[:, 0] - pa[:, 0]) * (po[:, 1] - pa[:, 1]) - (pb[:, 1] - pa[:, 1]) * (po[:, 0] - pa[:, 0])
-    bad = side >= 0
+    o = nbr[c, k]
+    face = gm.cells[c[:, None], simplex.FACES[d][k]]              # (m, d) the shared facet
+    other = gm.cells[o].sum(axis=1) - face.sum(axis=1)             # o's vertex off the facet
+    p = gm.points[gm.cells[c]].copy()
+    p[np.arange(len(c)), k] = gm.points[other]
+    bad = simplex.signed_measure(p) >= 0
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        cells = sorted({int(x) for x in np.concatenate([c[bad], d[bad]])})
-        raise RunError(f"{where}: {len(cells)} inverted (folded) triangle(s): cells {int(c[i])} and "
-                       f"{int(d[i])} (0-based, in file order) overlap across the edge between nodes "
-                       f"{int(a[i])} and {int(b[i])} "
-                       f"near {((pa[i] + pb[i]) / 2).round(6).tolist()}")
+        cells = sorted({int(x) for x in np.concatenate([c[bad], o[bad]])})
+        name = simplex.CELL_NAME[d]
+        raise RunError(f"{where}: {len(cells)} inverted (folded) {name}(s): cells {int(c[i])} and "
+                       f"{int(o[i])} (0-based, in file order) overlap across the "
+                       f"{simplex.FACET_NAME[d]} between nodes {face[i].tolist()} "
+                       f"near {gm.points[face[i]].mean(axis=0).round(6).tolist()}")
 
 
 def mesh_source(case, cache_dir=None):
@@ -222,39 +241,52 @@ def mesh_source(case, cache_dir=None):
 
 
 # ------------------------------------------------------------------------------ connectivity
+def _sorted_rows(rows):
+    """Order of the rows of an int array (n, d) lexicographically, and where row i == row i+1."""
+    order = np.lexsort(rows.T[::-1])
+    r = rows[order]
+    same = (r[1:] == r[:-1]).all(axis=1)
+    return order, same
+
+
 def neighbours(cells, n_nodes):
-    """nbr[c, k] = cell across edge k (opposite vertex k), -1 on the boundary."""
-    nc = len(cells)
-    e = np.sort(cells[:, EDGE], axis=2).reshape(-1, 2)          # (3 nc, 2)
-    key = e[:, 0] * n_nodes + e[:, 1]
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    nbr = np.full(3 * nc, INTERIOR, dtype=np.int64)
-    same = np.flatnonzero(ks[1:] == ks[:-1])
+    """nbr[c, k] = cell across facet k (opposite vertex k), -1 on the boundary; and the sorted
+    vertices of every facet (nc, d + 1, d)."""
+    nc, d = len(cells), cells.shape[1] - 1
+    faces = np.sort(cells[:, simplex.FACES[d]], axis=2)            # (nc, d + 1, d)
+    order, same = _sorted_rows(faces.reshape(-1, d))
+    nbr = np.full((d + 1) * nc, INTERIOR, dtype=np.int64)
+    same = np.flatnonzero(same)
     if len(same) and (np.diff(same) == 1).any():
-        raise RunError("mesh is not manifold: an edge is shared by more than two triangles")
+        raise RunError(f"mesh is not manifold: a {simplex.FACET_NAME[d]} is shared by more than "
+                       f"two {simplex.CELL_NAME[d]}s")
     a, b = order[same], order[same + 1]
-    nbr[a] = b // 3
-    nbr[b] = a // 3
-    return nbr.reshape(nc, 3), key.reshape(nc, 3)
+    nbr[a] = b // (d + 1)
+    nbr[b] = a // (d + 1)
+    return nbr.reshape(nc, d + 1), faces
 
 
-def boundary_map(gm, nbr, ekey):
-    """edge_bnd[c, k] = boundary index of the boundary edge k of cell c (-1 if interior)."""
-    n = len(gm.points)
-    bkey = np.sort(gm.bedges, axis=1)
-    bkey = bkey[:, 0] * n + bkey[:, 1]
+def boundary_map(gm, nbr, faces):
+    """edge_bnd[c, k] = boundary index of the boundary facet k of cell c (-1 if interior)."""
+    d = gm.dim
     edge_bnd = np.full(nbr.shape, -1, dtype=np.int64)
     open_ = np.flatnonzero(nbr.ravel() == INTERIOR)
-    order = np.argsort(bkey)
-    pos = np.searchsorted(bkey[order], ekey.ravel()[open_])
-    pos = np.minimum(pos, len(bkey) - 1)
-    hit = bkey[order][pos] == ekey.ravel()[open_]
+    # sort the open facets and the named boundary facets together: a named facet is followed
+    # by the open facet with the same vertices (ties: the named ones, listed first, come first)
+    rows = np.concatenate([np.sort(gm.bedges, axis=1), faces.reshape(-1, d)[open_]])
+    named = np.arange(len(rows)) < len(gm.bedges)
+    order = np.lexsort(np.vstack([~named, rows.T[::-1]]))
+    r = rows[order]
+    match = (r[1:] == r[:-1]).all(axis=1) & named[order[:-1]] & ~named[order[1:]]
+    hit_open = order[1:][match] - len(gm.bedges)
+    hit = np.zeros(len(open_), dtype=bool)
+    hit[hit_open] = True
     if not hit.all():
-        c = open_[~hit][0] // 3
-        raise RunError(f"mesh: {int((~hit).sum())} boundary edge(s) belong to no named physical "
-                       f"group (first in cell {c}, near {gm.points[gm.cells[c]].mean(0).round(4).tolist()})")
-    edge_bnd.ravel()[open_] = gm.btag[order][pos]
+        c = open_[~hit][0] // (d + 1)
+        raise RunError(f"mesh: {int((~hit).sum())} boundary {simplex.FACET_NAME[d]}(s) belong to no "
+                       f"named physical group (first in cell {c}, near "
+                       f"{gm.points[gm.cells[c]].mean(0).round(4).tolist()})")
+    edge_bnd.ravel()[open_[hit_open]] = gm.btag[order[:-1][match]]
     return edge_bnd
 
 
@@ -272,19 +304,18 @@ def cell_work(gm, case, velocity=None):
     sub-steps there), and the velocity-weighted partition is within 0.01% of the uniform one.
     The velocity weighting is for flows whose developed state is far from the initial one;
     no measured case here gains from it yet."""
-    from .expr import evaluate
-    p = gm.points[gm.cells]
-    h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
-                       - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
+    from .expr import evaluate_at
+    d = gm.dim
+    m = np.abs(math.factorial(d) * simplex.signed_measure(gm.points[gm.cells]))
+    h = np.sqrt(m) if d == 2 else m ** (1.0 / d)
     pc = case["particles"]
     if velocity is not None and len(velocity) == len(gm.points):
         U = np.linalg.norm(np.asarray(velocity)[gm.cells], axis=2).mean(axis=1)
     else:
-        x, y = gm.points.T
         speeds = [0.0]
         for e in list(case["initial"]["velocity"]) + [c for bc in case["boundary"].values()
                                                       for c in bc.get("velocity", [])]:
-            v = np.abs(evaluate(e, x, y, 0.0))      # (a boundary formula off its boundary
+            v = np.abs(evaluate_at(e, gm.points, 0.0))      # (a boundary formula off its boundary
             speeds.append(float(v[np.isfinite(v)].max(initial=0.0)))   # may be inf: skipped)
         U = max(speeds) or case["forces"]["reference_velocity"]
     nsub = np.clip(np.ceil(U * case["time"]["dt"] / (pc["substep_courant"] * h)), 1,
@@ -337,14 +368,19 @@ def fingerprint(gm):
 
 
 def hilbert_key(xy, bits=16):
-    """Position of each point along a Hilbert curve through the bounding square of `xy` (n, 2),
-    on a 2^bits x 2^bits grid: points close on the curve are close in the plane."""
+    """Position of each point along a Hilbert curve through the bounding square (cube) of `xy`
+    (n, d), on a 2^bits grid per axis: points close on the curve are close in space."""
     lo = xy.min(axis=0)
     span = max(float((xy.max(axis=0) - lo).max()), 1e-300) * (1 + 1e-9)
     n = 1 << bits
-    x = np.minimum(((xy[:, 0] - lo[0]) / span * n).astype(np.int64), n - 1)
-    y = np.minimum(((xy[:, 1] - lo[1]) / span * n).astype(np.int64), n - 1)
-    key = np.zeros(len(xy), dtype=np.int64)
+    X = [np.minimum(((xy[:, a] - lo[a]) / span * n).astype(np.int64), n - 1)
+         for a in range(xy.shape[1])]
+    return _hilbert_2d(X[0], X[1], n) if len(X) == 2 else _hilbert_nd(X, bits)
+
+
+def _hilbert_2d(x, y, n):
+    """The planar curve by quadrant rotation (the classic xy -> d)."""
+    key = np.zeros(len(x), dtype=np.int64)
     s = n >> 1
     while s > 0:
         rx = (x & s) > 0
@@ -359,17 +395,46 @@ def hilbert_key(xy, bits=16):
     return key
 
 
+def _hilbert_nd(X, bits):
+    """The curve in d dimensions (Skilling 2004, "Programming the Hilbert curve": axes to the
+    transposed index, then its bits interleaved); d * bits <= 62."""
+    X = [x.copy() for x in X]
+    d = len(X)
+    Q = 1 << (bits - 1)
+    while Q > 1:                                   # inverse undo of the excess work
+        P = Q - 1
+        for i in range(d):
+            hi = (X[i] & Q) > 0
+            t = np.where(hi, 0, (X[0] ^ X[i]) & P)
+            X[0] = np.where(hi, X[0] ^ P, X[0] ^ t)
+            if i:
+                X[i] = X[i] ^ t
+        Q >>= 1
+    for i in range(1, d):                          # Gray encode
+        X[i] ^= X[i - 1]
+    t = np.zeros_like(X[0])
+    Q = 1 << (bits - 1)
+    while Q > 1:
+        t = np.where((X[d - 1] & Q) > 0, t ^ (Q - 1), t)
+        Q >>= 1
+    key = np.zeros_like(X[0])
+    for b in range(bits - 1, -1, -1):
+        for i in range(d):
+            key = (key << 1) | (((X[i] ^ t) >> b) & 1)
+    return key
+
+
 def split(gm, nparts, part=None):
     """On rank 0: the local-mesh dictionaries of every rank (cell partition `part`, METIS's by
     default)."""
-    N, Nc = len(gm.points), len(gm.cells)
-    nbr_g, ekey = neighbours(gm.cells, N)
-    edge_bnd_g = boundary_map(gm, nbr_g, ekey)
+    N, Nc, nv = len(gm.points), len(gm.cells), gm.cells.shape[1]
+    nbr_g, faces = neighbours(gm.cells, N)
+    edge_bnd_g = boundary_map(gm, nbr_g, faces)
     if part is None:
         part = metis_partition(gm.cells, N, nparts)
 
     node_owner = np.full(N, nparts, dtype=np.int64)
-    np.minimum.at(node_owner, gm.cells.ravel(), np.repeat(part, 3))
+    np.minimum.at(node_owner, gm.cells.ravel(), np.repeat(part, nv))
     # locality: cells and nodes of a rank in Hilbert order (ties: file order)
     nkey = hilbert_key(gm.points)
     ckey = hilbert_key(gm.points[gm.cells].mean(axis=1))
@@ -416,23 +481,12 @@ def split(gm, nparts, part=None):
 
 
 def geometry(m):
-    """Areas, shape-function gradients, barycentric maps and sizes of the local cells."""
-    p = m.points[m.cells]                                    # (nc, 3, 2)
-    x, y = p[..., 0], p[..., 1]
-    # lambda_k = (a_k + b_k x + c_k y) / (2A) with the usual cyclic formulas
-    i, j = [1, 2, 0], [2, 0, 1]
-    a = x[:, i] * y[:, j] - x[:, j] * y[:, i]
-    b = y[:, i] - y[:, j]
-    c = x[:, j] - x[:, i]
-    two_a = a.sum(axis=1)
-    m.area = 0.5 * two_a
-    m.bary = np.stack([a, b, c], axis=2) / two_a[:, None, None]
-    m.grad = m.bary[:, :, 1:].copy()
-    m.h = np.sqrt(2.0 * m.area)
+    """Measures, shape-function gradients, barycentric maps and sizes of the local cells."""
+    m.area, m.bary, m.grad, m.h = simplex.cell_geometry(m.points, m.cells)
     return m
 
 
-def to_dmplex(comm, gm, part):
+def to_dmplex(comm, gm, part, dim):
     """The mesh as a distributed PETSc DMPlex: built on rank 0 (gm, part given there, None
     elsewhere), handed the METIS partition through a shell partitioner and distributed with a
     one-cell overlap.  Returns (dm, mesh_cell): mesh_cell[c] is the mesh (file) id of the
@@ -446,9 +500,9 @@ def to_dmplex(comm, gm, part):
         order = np.argsort(part, kind="stable").astype(PETSc.IntType)
         sizes = np.bincount(part, minlength=comm.size).astype(PETSc.IntType)
     else:
-        cells, pts = np.zeros((0, 3), dtype=PETSc.IntType), np.zeros((0, 2))
+        cells, pts = np.zeros((0, dim + 1), dtype=PETSc.IntType), np.zeros((0, dim))
         order, sizes = np.zeros(0, dtype=PETSc.IntType), np.zeros(comm.size, dtype=PETSc.IntType)
-    dm = PETSc.DMPlex().createFromCellList(2, cells, pts, interpolate=True, comm=comm)
+    dm = PETSc.DMPlex().createFromCellList(dim, cells, pts, interpolate=True, comm=comm)
     partitioner = dm.getPartitioner()
     partitioner.setType(PETSc.Partitioner.Type.SHELL)
     partitioner.setShellPartition(comm.size, sizes, order)
@@ -502,7 +556,7 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None):
     local = comm.scatter(parts, root=0)
     mesh = geometry(Mesh(comm=comm, **local))
     if with_dmplex:
-        mesh.dm, mesh.dm_cell = to_dmplex(comm, gm, part)
+        mesh.dm, mesh.dm_cell = to_dmplex(comm, gm, part, mesh.dim)
         owned, overlap = dmplex_cells(mesh.dm, mesh.dm_cell)
         same = (np.array_equal(owned, np.sort(mesh.cell_gid[:mesh.n_own_cells])) and
                 np.array_equal(overlap, np.sort(mesh.cell_gid[mesh.n_own_cells:])))
