@@ -1,6 +1,6 @@
 """Boundary conditions keyed by gmsh physical name, evaluated on the local nodes.
 
-- `velocity = [vx, vy]`: Dirichlet velocity (wall, lid, inflow); particles that reach such a
+- `velocity = [vx, vy]` (2D) or `[vx, vy, vz]` (3D): Dirichlet velocity (wall, lid, inflow); particles that reach such a
   boundary are held inside the domain.
 - `pressure = p`: open boundary with Dirichlet pressure (outlet); particles that cross it leave
   and are counted as outflow.
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from mpi4py import MPI
 
-from .expr import evaluate, variables
+from .expr import evaluate_at, variables
 from .mesh import OPEN, WALL
 from .parallel import RunError, raise_first
 
@@ -21,30 +21,30 @@ from .parallel import RunError, raise_first
 class BoundaryConditions:
     vel_nodes: np.ndarray     # local nodes with Dirichlet velocity
     vel_expr: list            # per entry of vel_nodes: index into exprs
-    exprs: list               # [(vx, vy)]
+    exprs: list               # [(vx, vy)] or [(vx, vy, vz)]
     vel_names: list           # the boundary name of each entry of exprs
     p_nodes: np.ndarray       # local nodes with Dirichlet pressure
     p_expr: list              # [(expr, selection of p_nodes)]
     p_names: list             # the boundary name of each entry of p_expr
-    edge_kind: np.ndarray     # (ncl, 3) WALL / OPEN for boundary edges (-1 interior)
+    edge_kind: np.ndarray     # (ncl, d + 1) WALL / OPEN for boundary facets (-1 interior)
     pinned: bool              # no pressure boundary: one node's pressure fixed to 0
     source: str = "the case"  # the case file, for messages
 
     def velocity(self, mesh, t):
-        """(len(vel_nodes), 2) Dirichlet velocity at time t."""
-        x, y = mesh.points[self.vel_nodes].T
-        out = np.zeros((len(self.vel_nodes), 2))
-        for k, (ex, ey) in enumerate(self.exprs):
+        """(len(vel_nodes), d) Dirichlet velocity at time t."""
+        pts = mesh.points[self.vel_nodes]
+        out = np.zeros((len(self.vel_nodes), mesh.dim))
+        for k, exprs in enumerate(self.exprs):
             sel = self.vel_expr == k
-            out[sel, 0] = evaluate(ex, x[sel], y[sel], t)
-            out[sel, 1] = evaluate(ey, x[sel], y[sel], t)
+            for a, e in enumerate(exprs):
+                out[sel, a] = evaluate_at(e, pts[sel], t)
         return out
 
     def pressure(self, mesh, t):
-        x, y = mesh.points[self.p_nodes].T
+        pts = mesh.points[self.p_nodes]
         out = np.zeros(len(self.p_nodes))
         for expr, sel in self.p_expr:
-            out[sel] = evaluate(expr, x[sel], y[sel], t)
+            out[sel] = evaluate_at(expr, pts[sel], t)
         return out
 
     @property
@@ -78,9 +78,10 @@ class BoundaryConditions:
                                  self.p_expr[k][0], mesh.points[self.p_nodes[i]], t))
         raise_first(comm, first)
 
-    def vel_dof_mask(self, n_local_nodes):
-        mask = np.zeros(2 * n_local_nodes, dtype=bool)
-        mask[2 * self.vel_nodes] = mask[2 * self.vel_nodes + 1] = True
+    def vel_dof_mask(self, n_local_nodes, d):
+        mask = np.zeros(d * n_local_nodes, dtype=bool)
+        for a in range(d):
+            mask[d * self.vel_nodes + a] = True
         return mask
 
     def p_mask(self, n_local_nodes):

@@ -3,9 +3,9 @@
 A checkpoint holds everything the next step needs, in the mesh (file) numbering, so that it does
 not depend on the rank count that wrote it:
 
-  /nodes/velocity (N, 2), /nodes/pressure (N,)          V^n, p^n
-  /nodes/velocity_prev, /nodes/acceleration_prev (N, 2) V^{n-1}, a^{n-1} (streamline extrapolation)
-  /particles/x, v (Np, 2), pid, cell (Np,)              sorted by (mesh cell, id)
+  /nodes/velocity (N, d), /nodes/pressure (N,)          V^n, p^n
+  /nodes/velocity_prev, /nodes/acceleration_prev (N, d) V^{n-1}, a^{n-1} (streamline extrapolation)
+  /particles/x, v (Np, d), pid, cell (Np,)              sorted by (mesh cell, id)
   /history/forces_<boundary> (steps, 6), /history/steps (steps, 5)
                                                         the rows of the CSV files so far
   attributes: format, version, step, time, dt, the particle balance, solver counters, the
@@ -96,8 +96,8 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     comm.Barrier()
 
     has_prev = s.V_prev is not None
-    Vp = s.V_prev[:n] if has_prev else np.zeros((n, 2))
-    Ap = s.A_prev[:n] if has_prev else np.zeros((n, 2))
+    Vp = s.V_prev[:n] if has_prev else np.zeros((n, mesh.dim))
+    Ap = s.A_prev[:n] if has_prev else np.zeros((n, mesh.dim))
     nodes = records(mid=mesh.node_mid[:n], V=s.V.own, p=s.p.own[:, 0], Vp=Vp, Ap=Ap)
     nodes = exchange(comm, block_rank(nodes["mid"], N, comm.size), nodes)
     lo, hi = block(N, comm.size, comm.rank)
@@ -250,18 +250,19 @@ def read(comm, path, mesh, solver, attrs):
     check_all(comm, err is None, err)
 
     vals = fetch(comm, mesh.node_mid[:n], lo, blockvals)
-    V, p = Nodal(mesh, 2), Nodal(mesh, 1)
-    V.own[:] = vals[:, 0:2]
-    p.own[:, 0] = vals[:, 2]
+    d = mesh.dim
+    V, p = Nodal(mesh, d), Nodal(mesh, 1)
+    V.own[:] = vals[:, 0:d]
+    p.own[:, 0] = vals[:, d]
     V.update()
     p.update()
-    prev = Nodal(mesh, 2)
+    prev = Nodal(mesh, d)
     V_prev = A_prev = None
     if bool(attrs["has_prev"]):
-        prev.own[:] = vals[:, 3:5]
+        prev.own[:] = vals[:, d + 1:2 * d + 1]
         prev.update()
         V_prev = prev.a.copy()
-        prev.own[:] = vals[:, 5:7]
+        prev.own[:] = vals[:, 2 * d + 1:3 * d + 1]
         prev.update()
         A_prev = prev.a.copy()
 

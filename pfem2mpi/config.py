@@ -67,7 +67,8 @@ SCHEMA = {
     "forces": {
         "boundaries": (list, []),
         "reference_velocity": (float, 1.0),
-        "reference_length": (float, 1.0),
+        "reference_length": (float, 1.0),  # 2D coefficients 2 F / (rho U^2 L); and St = f L / U
+        "reference_area": (float, 1.0),    # 3D coefficients 2 F / (rho U^2 A)
         "average_from": (float, 0.0),     # start of the averaging window (time)
         "smooth_time": (float, 0.0),      # averaging of the signal for maxima; 0: 0.05 L_ref/U_ref
     },
@@ -242,8 +243,9 @@ def validate(raw, source="<case>"):
     if (m["file"] is None) == (m["generator"] is None):
         raise CaseError(f"{source}: [mesh] needs exactly one of 'file' or 'generator'")
     iv = case["initial"]["velocity"]
-    if len(iv) != 2:
-        raise CaseError(f"{source}: initial.velocity must have 2 components")
+    if len(iv) not in (2, 3):
+        raise CaseError(f"{source}: initial.velocity = {iv!r}: expected [vx, vy] (2D) or "
+                        "[vx, vy, vz] (3D)")
     for i, e in enumerate(iv):
         check_expression(e, f"{source}: initial.velocity[{i}]")
     check_expression(case["initial"]["pressure"], f"{source}: initial.pressure")
@@ -264,8 +266,9 @@ def validate(raw, source="<case>"):
         out = {}
         if "velocity" in bc:
             vel = bc["velocity"]
-            if not isinstance(vel, list) or len(vel) != 2:
-                raise CaseError(f"{where}.velocity = {vel!r}: expected two components [vx, vy]")
+            if not isinstance(vel, list) or len(vel) not in (2, 3):
+                raise CaseError(f"{where}.velocity = {vel!r}: expected [vx, vy] (2D) or "
+                                "[vx, vy, vz] (3D)")
             for i, e in enumerate(vel):
                 check_expression(e, f"{where}.velocity[{i}]")
             out["velocity"] = list(vel)
@@ -273,10 +276,20 @@ def validate(raw, source="<case>"):
             check_expression(bc["pressure"], f"{where}.pressure")
             out["pressure"] = bc["pressure"]
         case["boundary"][name] = out
+    given = [(f"boundary.{n}.velocity", len(bc["velocity"])) for n, bc in case["boundary"].items()
+             if "velocity" in bc]
+    if "velocity" in (raw.get("initial") or {}):
+        given.insert(0, ("initial.velocity", len(iv)))
+    elif given:
+        case["initial"]["velocity"] = ["0"] * given[0][1]
+    for key, n in given[1:]:
+        if n != given[0][1]:
+            raise CaseError(f"{source}: {key} has {n} components but {given[0][0]} has "
+                            f"{given[0][1]}: every velocity of a case has d components")
     for b in case["forces"]["boundaries"]:
         if b not in case["boundary"]:
             raise CaseError(f"{source}: forces.boundaries names {b!r}, which has no [boundary.{b}]")
-    for k in ("reference_velocity", "reference_length"):
+    for k in ("reference_velocity", "reference_length", "reference_area"):
         if not case["forces"][k] > 0:
             raise CaseError(f"{source}: forces.{k} must be positive")
     return case
@@ -340,3 +353,16 @@ def to_toml(case):
         lines += [f"{k} = {val(v)}" for k, v in bc.items()]
         lines.append("")
     return "\n".join(lines)
+
+
+def check_dimension(case, d, where):
+    """The case's velocities have one component per mesh dimension d (known once the mesh is read)."""
+    source = case.get("source", "the case")
+    n = len(case["initial"]["velocity"])
+    if n == d:
+        return
+    from .parallel import RunError
+    key = next((f"boundary.{k}.velocity" for k, bc in case["boundary"].items() if "velocity" in bc),
+               "initial.velocity")
+    want = "[vx, vy]" if d == 2 else "[vx, vy, vz]"
+    raise RunError(f"{source}: {key} has {n} components but the mesh {where} is {d}D: give {want}")

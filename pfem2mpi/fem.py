@@ -1,7 +1,10 @@
-"""P1 triangle element matrices and their assembly into preallocated PETSc matrices.
+"""P1 simplex element matrices (triangles and tetrahedra) and their assembly into preallocated
+PETSc matrices.
 
-Element matrices are computed for all local cells at once as (ncells, rows, cols) arrays.
-Velocity degrees of freedom are interleaved: dof 2*i + a is component a of node i.
+Element matrices are computed for all local cells at once as (ncells, rows, cols) arrays from the
+cell measures `vol` (area in 2D, volume in 3D) and the shape-function gradients `grad`
+(ncells, d + 1, d); the dimension comes from `grad`.  Velocity degrees of freedom are
+interleaved: dof d*i + a is component a of node i.
 
 Each rank assembles only the rows it owns, from its local cells (owned and ghost): every cell
 touching an owned node is local (see mesh.py), so no entries travel between ranks and the
@@ -13,54 +16,56 @@ from petsc4py import PETSc
 
 
 # ---------------------------------------------------------------------------- element matrices
-def element_mass(area):
-    """Consistent mass: int N_i N_j = A/12 (1 + delta_ij)."""
-    return area[:, None, None] / 12.0 * (np.ones((3, 3)) + np.eye(3))
+def element_mass(vol, n=3):
+    """Consistent mass of the n = d + 1 vertex simplex: int N_i N_j = |K| (1 + delta_ij) / (n (n + 1))
+    (A/12 (1 + delta_ij) on a triangle, V/20 (1 + delta_ij) on a tetrahedron)."""
+    return vol[:, None, None] / (n * (n + 1)) * (np.ones((n, n)) + np.eye(n))
 
 
-def element_lumped_mass(area):
-    """Row-sum lumped mass: A/3 per vertex."""
-    return np.repeat(area[:, None] / 3.0, 3, axis=1)
+def element_lumped_mass(vol, n=3):
+    """Row-sum lumped mass: |K| / n per vertex."""
+    return np.repeat(vol[:, None] / n, n, axis=1)
 
 
-def element_laplace(area, grad):
+def element_laplace(vol, grad):
     """int grad N_i . grad N_j."""
-    return area[:, None, None] * np.einsum("cia,cja->cij", grad, grad)
+    return vol[:, None, None] * np.einsum("cia,cja->cij", grad, grad)
 
 
-def element_viscous(area, grad, mu):
-    """Symmetric-gradient viscous matrix int mu grad(v) : (grad u + grad u^T), 6x6.
+def element_viscous(vol, grad, mu):
+    """Symmetric-gradient viscous matrix int mu grad(v) : (grad u + grad u^T), (n d) x (n d).
 
-    Entry ((i,a),(j,b)) = mu A [delta_ab grad N_i . grad N_j + dN_i/dx_b dN_j/dx_a].
+    Entry ((i,a),(j,b)) = mu |K| [delta_ab grad N_i . grad N_j + dN_i/dx_b dN_j/dx_a].
     """
-    nc = len(area)
+    nc, n, d = grad.shape
     lap = np.einsum("cia,cja->cij", grad, grad)
-    k = np.zeros((nc, 3, 2, 3, 2))
-    for a in range(2):
+    k = np.zeros((nc, n, d, n, d))
+    for a in range(d):
         k[:, :, a, :, a] += lap
     k += np.einsum("cib,cja->ciajb", grad, grad)
-    return (mu * area)[:, None, None] * k.reshape(nc, 6, 6)
+    return (mu * vol)[:, None, None] * k.reshape(nc, n * d, n * d)
 
 
-def element_gradient(area, grad):
-    """G: ((i,a), j) = int N_i dN_j/dx_a = A/3 dN_j/dx_a   (6x3; G p is the nodal force of grad p)."""
-    nc = len(area)
-    g = np.broadcast_to((area[:, None, None] / 3.0 * grad.transpose(0, 2, 1))[:, None], (nc, 3, 2, 3))
-    return g.reshape(nc, 6, 3).copy()
+def element_gradient(vol, grad):
+    """G: ((i,a), j) = int N_i dN_j/dx_a = |K|/n dN_j/dx_a   ((n d) x n; G p is the nodal force of
+    grad p)."""
+    nc, n, d = grad.shape
+    g = np.broadcast_to((vol[:, None, None] / n * grad.transpose(0, 2, 1))[:, None], (nc, n, d, n))
+    return g.reshape(nc, n * d, n).copy()
 
 
-def element_divergence(area, grad):
-    """C: (q, (j,b)) = int N_q dN_j/dx_b = A/3 dN_j/dx_b   (3x6; C u is the weak divergence)."""
-    nc = len(area)
-    d = (area[:, None] / 3.0)[:, :, None] * grad.reshape(nc, 1, 6)
-    return np.broadcast_to(d, (nc, 3, 6)).copy()
+def element_divergence(vol, grad):
+    """C: (q, (j,b)) = int N_q dN_j/dx_b = |K|/n dN_j/dx_b   (n x (n d); C u is the weak divergence)."""
+    nc, n, d = grad.shape
+    dv = (vol[:, None] / n)[:, :, None] * grad.reshape(nc, 1, n * d)
+    return np.broadcast_to(dv, (nc, n, n * d)).copy()
 
 
-def element_stab_projection(area, grad, tau):
-    """int tau dN_q/dx_b N_j  ((q, (j,b)), 3x6): tests a nodal vector field Pi with grad q."""
-    nc = len(area)
-    s = (tau * area / 3.0)[:, None, None, None] * grad[:, :, None, :]   # (c, q, j, b)
-    return np.broadcast_to(s, (nc, 3, 3, 2)).reshape(nc, 3, 6).copy()
+def element_stab_projection(vol, grad, tau):
+    """int tau dN_q/dx_b N_j  ((q, (j,b)), n x (n d)): tests a nodal vector field Pi with grad q."""
+    nc, n, d = grad.shape
+    s = (tau * vol / n)[:, None, None, None] * grad[:, :, None, :]   # (c, q, j, b)
+    return np.broadcast_to(s, (nc, n, n, d)).reshape(nc, n, n * d).copy()
 
 
 def stabilisation_tau(h, nu, dt):
@@ -73,7 +78,7 @@ def stabilisation_tau(h, nu, dt):
 
 # ---------------------------------------------------------------------------------- assembly
 def local_dofs(cells, bs):
-    """(ncells, 3*bs) local dof indices of each cell."""
+    """(ncells, (d + 1) bs) local dof indices of each cell."""
     return (cells[:, :, None] * bs + np.arange(bs)).reshape(len(cells), -1)
 
 
@@ -139,7 +144,7 @@ def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
     each step then need no communication but one gather and scatter of the vector, which on
     2 ranks made the pressure solve 2-4 times faster than MUMPS's distributed solve (DFG 2D-2,
     12k rows; Re 1000 cylinder, 46k rows).  Memory: each rank holds the whole factor (for
-    100k rows of a 2D P1 Laplacian, of the order of 100 MB).
+    100k rows of a 2D P1 Laplacian, of the order of 100 MB; 3D factors fill in far more).
     """
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)

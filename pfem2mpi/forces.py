@@ -12,6 +12,8 @@ recommended way: it converges at the rate of the velocity, unlike a pointwise su
 import numpy as np
 from mpi4py import MPI
 
+from .fem import element_mass
+
 
 class ForceBoundary:
     def __init__(self, mesh, nodes):
@@ -20,28 +22,28 @@ class ForceBoundary:
         own = np.arange(mesh.n_own_cells)
         cw = w[mesh.cells[own]]
         self.cells = own[cw.any(axis=1)]
-        self.w = cw[cw.any(axis=1)]                            # (nc, 3)
+        self.w = cw[cw.any(axis=1)]                            # (nc, d + 1)
         self.gradw = np.einsum("ci,cia->ca", self.w, mesh.grad[self.cells])
         self.mesh = mesh
 
     def force(self, V1, V0, p1, rho, mu, dt):
-        """Force (fx, fy) from the end-of-step velocity V1, the previous V0 and pressure p1."""
+        """Force (fx, fy[, fz]) from the end-of-step velocity V1, the previous V0 and pressure p1."""
         m = self.mesh
         c = self.cells
         area = m.area[c]
         cn = m.cells[c]
-        u = V1[cn]                                             # (nc, 3, 2)
+        u = V1[cn]                                             # (nc, d + 1, d)
         dudt = (V1[cn] - V0[cn]) / dt
         gu = np.einsum("cja,cjb->cab", u, m.grad[c])           # (grad u)_ab = du_a/dx_b
-        mass = area[:, None, None] / 12.0 * (np.ones((3, 3)) + np.eye(3))
+        mass = element_mass(area, cn.shape[1])
         mu_w = np.einsum("ci,cij->cj", self.w, mass)           # int w N_j
         inertia = np.einsum("cj,cja->ca", mu_w, dudt)
         mu_u = np.einsum("cj,cjb->cb", mu_w, u)                # int w u_b
         convect = np.einsum("cb,cab->ca", mu_u, gu)            # int w (u . grad u)_a
         pm = p1[cn].mean(axis=1)
         sigma = mu * (gu + gu.transpose(0, 2, 1))
-        sigma[:, 0, 0] -= pm
-        sigma[:, 1, 1] -= pm
+        for a in range(m.dim):
+            sigma[:, a, a] -= pm
         stress = np.einsum("cab,cb->ca", sigma, self.gradw) * area[:, None]
         f = -(rho * (inertia + convect) + stress).sum(axis=0)
         return m.comm.allreduce(f, op=MPI.SUM)

@@ -10,7 +10,8 @@ import os
 
 from .config import to_toml
 
-FORCE_HEADER = ["step", "time", "fx", "fy", "cd", "cl"]
+FORCE_HEADER = {2: ["step", "time", "fx", "fy", "cd", "cl"],
+                3: ["step", "time", "fx", "fy", "fz", "cd", "cl", "cz"]}
 
 
 def check_writable(out_dir):
@@ -72,9 +73,9 @@ class CsvLog:
         self.f.close()
 
 
-def ForceLog(out_dir, boundary, rows=None):
-    """forces_<boundary>.csv: step,time,fx,fy,cd,cl."""
-    return CsvLog(os.path.join(out_dir, f"forces_{boundary}.csv"), FORCE_HEADER, {0}, rows)
+def ForceLog(out_dir, boundary, rows=None, dim=2):
+    """forces_<boundary>.csv: step,time,fx,fy,cd,cl (3D: step,time,fx,fy,fz,cd,cl,cz)."""
+    return CsvLog(os.path.join(out_dir, f"forces_{boundary}.csv"), FORCE_HEADER[dim], {0}, rows)
 
 
 def StepLog(out_dir, rows=None):
@@ -88,7 +89,8 @@ def read_forces(path):
     with open(path) as f:
         r = csv.DictReader(f)
         rows = list(r)
-    return {k: [float(row[k]) for row in rows] for k in FORCE_HEADER}
+        names = r.fieldnames
+    return {k: [float(row[k]) for row in rows] for k in names}
 
 
 def write_summary(out_dir, summary):
@@ -134,7 +136,7 @@ def read_fields(run_dir, step=None):
                              f"{steps[:5]}{' ...' if len(steps) > 5 else ''}")
         g = f[f"step_{step:08d}"]
         return {"points": f["mesh/points"][...], "cells": f["mesh/cells"][...],
-                "velocity": g["velocity"][:, :2], "pressure": g["pressure"][...],
+                "velocity": g["velocity"][:, :f["mesh/points"].shape[1]], "pressure": g["pressure"][...],
                 "vorticity": g["vorticity"][...], "time": float(g.attrs["time"]),
                 "step": int(g.attrs["step"])}
 

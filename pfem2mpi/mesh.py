@@ -540,6 +540,8 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None):
         path = mesh_source(case)
         gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"])
         check_names(gm.names, case, path)
+        from .config import check_dimension
+        check_dimension(case, gm.dim, repr(path))
         velocity = None
         if velocity_from is not None and comm.size > 1:
             import h5py

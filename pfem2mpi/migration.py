@@ -17,8 +17,10 @@ from .parallel import RunError
 # Errors found on one rank only are RuntimeErrors (not RunError, which every rank raises
 # together): the excepthook installed by the CLI then aborts all ranks instead of hanging.
 
-WIRE = np.dtype([("x", "f8", 2), ("v", "f8", 2), ("dts", "f8"), ("pid", "i8"), ("gcell", "i8"),
-                 ("nsub", "i8"), ("status", "i8")])
+def wire(d):
+    """The message record of one particle in d dimensions."""
+    return np.dtype([("x", "f8", d), ("v", "f8", d), ("dts", "f8"), ("pid", "i8"), ("gcell", "i8"),
+                     ("nsub", "i8"), ("status", "i8")])
 
 
 class Migrator:
@@ -28,6 +30,7 @@ class Migrator:
         self.mesh = mesh
         self.comm = mesh.comm
         self.nbrs = [int(r) for r in mesh.neighbours]
+        self.wire = wire(mesh.dim)
         self._order = np.argsort(mesh.cell_gid)
         self._sorted = mesh.cell_gid[self._order]
         self.sent_total = 0
@@ -52,7 +55,7 @@ class Migrator:
         if len(idx) and not np.isin(dest, self.nbrs).all():
             raise RuntimeError(f"rank {self.comm.rank}: particle bound for rank "
                            f"{dest[~np.isin(dest, self.nbrs)][0]}, not a neighbour")
-        out = np.empty(len(idx), dtype=WIRE)
+        out = np.empty(len(idx), dtype=self.wire)
         out["x"], out["v"], out["dts"] = parts.x[idx], parts.v[idx], parts.dts[idx]
         out["pid"], out["gcell"] = parts.pid[idx], mesh.cell_gid[parts.cell[idx]]
         out["nsub"], out["status"] = parts.nsub[idx], parts.status[idx]
@@ -63,7 +66,7 @@ class Migrator:
         reqs += [self.comm.Isend(np.array([counts[r]], dtype=np.int64), dest=r, tag=11)
                  for r in self.nbrs]
         MPI.Request.Waitall(reqs)
-        bufs = {r: np.empty(int(incoming[r][0]), dtype=WIRE) for r in self.nbrs}
+        bufs = {r: np.empty(int(incoming[r][0]), dtype=self.wire) for r in self.nbrs}
         sends = {r: np.ascontiguousarray(out[dest == r]) for r in self.nbrs}
         reqs = [self.comm.Irecv([bufs[r].view(np.uint8), MPI.BYTE], source=r, tag=12)
                 for r in self.nbrs]
@@ -71,7 +74,7 @@ class Migrator:
                  for r in self.nbrs]
         MPI.Request.Waitall(reqs)
 
-        got = np.concatenate([bufs[r] for r in self.nbrs]) if self.nbrs else np.empty(0, WIRE)
+        got = np.concatenate([bufs[r] for r in self.nbrs]) if self.nbrs else np.empty(0, self.wire)
         if len(idx) or len(got):        # one copy of the particle arrays, and only if needed
             keep = np.ones(len(parts), dtype=bool)
             keep[idx] = False

@@ -8,9 +8,10 @@ import numpy as np
 from mpi4py.MPI import COMM_SELF
 
 from .boundary import check_names, require_finite
-from .config import PATH_CFL
-from .expr import evaluate
+from .config import PATH_CFL, check_dimension
+from .expr import evaluate_at
 from .mesh import cell_work, metis_partition, mesh_source, neighbours, read_gmsh
+from .simplex import cell_geometry
 
 
 def describe(case, ranks):
@@ -18,20 +19,20 @@ def describe(case, ranks):
     path = mesh_source(case)
     gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"])
     check_names(gm.names, case, path)
+    d = gm.dim
+    check_dimension(case, d, repr(path))
     nbr, _ = neighbours(gm.cells, len(gm.points))
     N, Nc = len(gm.points), len(gm.cells)
-    p = gm.points[gm.cells]
-    area = 0.5 * np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
-                        - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
-    h = np.sqrt(2.0 * area)
+    h = cell_geometry(gm.points, gm.cells)[3]
+    cells, facets = ("triangles", "edges") if d == 2 else ("tetrahedra", "faces")
     out = [f"case {case['name']}: ok",
-           f"mesh {path}: {N} nodes, {Nc} triangles, cell size h = sqrt(2 area) "
+           f"mesh {path}: {N} nodes, {Nc} {cells}, cell size h = "
+           f"{'sqrt(2 area)' if d == 2 else '(6 volume)^(1/3)'} "
            f"min {h.min():.4g} mean {h.mean():.4g} max {h.max():.4g}; "
            f"bounding box {gm.points.min(0).round(6).tolist()} - {gm.points.max(0).round(6).tolist()}"]
 
     out.append("boundaries:")
     src = case.get("source", "the case")
-    x, y = gm.points.T
     t_samples = np.linspace(0.0, case["time"]["end"], 21)
     u_bnd = 0.0
     for b, name in enumerate(gm.names):
@@ -39,35 +40,34 @@ def describe(case, ranks):
         nodes = np.unique(edges)
         bc = case["boundary"][name]
         if "velocity" in bc:
-            ex, ey = bc["velocity"]
+            ev = tuple(bc["velocity"])
             sp = 0.0
             for t in t_samples:
-                v = np.stack([evaluate(ex, x[nodes], y[nodes], t),
-                              evaluate(ey, x[nodes], y[nodes], t)], axis=1)
+                v = np.stack([evaluate_at(e, gm.points[nodes], t) for e in ev], axis=1)
                 require_finite(COMM_SELF, v, gm.points[nodes], nodes, src,
-                               f"boundary.{name}.velocity", (ex, ey), t)
-                sp = max(sp, float(np.hypot(*v.T).max()))
+                               f"boundary.{name}.velocity", ev, t)
+                sp = max(sp, float(np.linalg.norm(v, axis=1).max()))
             u_bnd = max(u_bnd, sp)
             what = f"velocity {bc['velocity']} (max speed {sp:.4g} over t in [0, end])  particles held inside"
         else:
             for t in t_samples:
-                require_finite(COMM_SELF, evaluate(bc["pressure"], x[nodes], y[nodes], t),
+                require_finite(COMM_SELF, evaluate_at(bc["pressure"], gm.points[nodes], t),
                                gm.points[nodes], nodes, src, f"boundary.{name}.pressure",
                                (bc["pressure"],), t)
             what = f"pressure {bc['pressure']!r}  open: particles leave here"
-        out.append(f"  {name:14s} {len(edges):6d} edges {len(nodes):6d} nodes  {what}")
+        out.append(f"  {name:14s} {len(edges):6d} {facets} {len(nodes):6d} nodes  {what}")
     if not any("pressure" in case["boundary"][n] for n in gm.names):
         out.append("  (no pressure boundary: the pressure is fixed to 0 at one node)")
 
     f = case["fluid"]
     nu = f["viscosity"] / f["density"]
-    ex, ey = case["initial"]["velocity"]
-    v0 = np.stack([evaluate(ex, x, y, 0.0), evaluate(ey, x, y, 0.0)], axis=1)
+    ev = tuple(case["initial"]["velocity"])
+    v0 = np.stack([evaluate_at(e, gm.points, 0.0) for e in ev], axis=1)
     require_finite(COMM_SELF, v0, gm.points, np.arange(len(gm.points)), src, "initial.velocity",
-                   (ex, ey), 0.0)
-    u0 = float(np.hypot(*v0.T).max())
+                   ev, 0.0)
+    u0 = float(np.linalg.norm(v0, axis=1).max())
     ep = case["initial"]["pressure"]
-    require_finite(COMM_SELF, evaluate(ep, x, y, 0.0), gm.points, np.arange(len(gm.points)), src,
+    require_finite(COMM_SELF, evaluate_at(ep, gm.points, 0.0), gm.points, np.arange(len(gm.points)), src,
                    "initial.pressure", (ep,), 0.0)
     fc = case["forces"]
     U = max(u0, u_bnd, fc["reference_velocity"] if fc["boundaries"] else 0.0)
@@ -93,7 +93,7 @@ def describe(case, ranks):
     out.append(f"viscous number nu dt / h_min^2 = {visc:.3g}")
 
     pc = case["particles"]
-    out.append(f"particles: {3 * Nc * pc['initial_per_subelement']} at the start "
+    out.append(f"particles: {(d + 1) * Nc * pc['initial_per_subelement']} at the start "
                f"({pc['initial_per_subelement']} per sub-element, kept within "
                f"[{pc['min_per_subelement']}, {pc['max_per_subelement']}]); sub-steps of "
                f"{pc['substep_courant']:g} h, at most {pc['max_substeps']} per step "
@@ -107,7 +107,7 @@ def describe(case, ranks):
         out.append(f"partition for {ranks} ranks (METIS, balancing cells and expected streamline "
                    f"sub-steps): cells per rank {cnt.min()} - {cnt.max()}, imbalance (max / mean) "
                    f"of cells {cnt.max() / cnt.mean():.3f} and of sub-steps "
-                   f"{sub.max() / sub.mean():.3f}, {cut} cut edges")
+                   f"{sub.max() / sub.mean():.3f}, {cut} cut {facets}")
     else:
         out.append("partition: 1 rank (give --ranks N to see a METIS partition)")
     ck, o = case["checkpoint"], case["output"]

@@ -131,12 +131,16 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
 
     fc = case["forces"]
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
-    qref = 0.5 * rho * fc["reference_velocity"] ** 2 * fc["reference_length"]
+    # force coefficients: 2 F / (rho U^2 L) in 2D (per unit depth), 2 F / (rho U^2 A) in 3D
+    d = mesh.dim
+    qref = 0.5 * rho * fc["reference_velocity"] ** 2 * (fc["reference_length"] if d == 2
+                                                          else fc["reference_area"])
     bodies = {b: ForceBoundary(mesh, mesh.boundary_nodes(b)) for b in fc["boundaries"]}
     logs = on_root(comm, lambda: dict(
-        {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}")) for b in bodies},
+        {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}"), d) for b in bodies},
         steps=io.StepLog(out_dir, hist.get("steps")))) or {}
-    history = {b: [(r[1], r[4], r[5]) for r in hist.get(f"forces_{b}", [])] for b in bodies}
+    icd = io.FORCE_HEADER[d].index("cd")
+    history = {b: [(r[1], r[icd], r[icd + 1]) for r in hist.get(f"forces_{b}", [])] for b in bodies}
     cfl_rows = hist.get("steps", np.zeros((0, 5)))
     cfl_max = float(np.max(cfl_rows[:, 2])) if len(cfl_rows) else 0.0
     cfl_hist = list(cfl_rows[:, 3])
@@ -198,10 +202,10 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
                 raise RunError(f"stopped at step {bad_step}, t = {bad_t:.6g}: {problem}{hint}{note}")
             with solver.timer("forces"):
                 for b, body in bodies.items():
-                    fx, fy = body.force(s.V.a, V0, s.p.a[:, 0], rho, mu, dt)
-                    history[b].append((s.t, fx / qref, fy / qref))
+                    f = body.force(s.V.a, V0, s.p.a[:, 0], rho, mu, dt)
+                    history[b].append((s.t, f[0] / qref, f[1] / qref))
                     if comm.rank == 0:
-                        logs[f"forces_{b}"].add(s.step, s.t, fx, fy, fx / qref, fy / qref)
+                        logs[f"forces_{b}"].add(s.step, s.t, *f, *(f / qref))
             if (cmax > PATH_CFL >= cfl_max and case["solver"]["pressure_gradient"] == "path"
                     and comm.rank == 0):          # a warning: printed even with --quiet
                 print(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."

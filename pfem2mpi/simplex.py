@@ -81,3 +81,8 @@ def facet_key_of(facets, n_nodes):
     for a in range(1, f.shape[1]):
         key = key * n_nodes + f[:, a]
     return key
+
+
+def point_str(p, fmt=".4g"):
+    """'(x, y)' or '(x, y, z)' for messages."""
+    return "(" + ", ".join(format(float(v), fmt) for v in p) + ")"

@@ -64,10 +64,11 @@ from petsc4py import PETSc
 
 from . import fem, particles as P
 from .boundary import require_finite, setup as setup_bc
-from .expr import evaluate
+from .expr import evaluate_at
 from .migration import Migrator
 from .parallel import RunError, ghost_vec, update_ghosts
 from .projection import NMOM, project
+from .simplex import point_str
 
 STAGES = ["I_acceleration", "II_streamlines", "II_migration", "III_projection", "IV_viscous",
           "V_pressure", "VI_IX_correction", "reseed", "forces", "output", "checkpoint"]
@@ -121,25 +122,26 @@ def build_operators(mesh, bc, case, dt):
     comm = mesh.comm
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
     th_v, th_p = case["solver"]["theta_viscous"], case["solver"]["theta_pressure"]
-    area, grad = mesh.area, mesh.grad
+    area, grad, d = mesh.area, mesh.grad, mesh.dim
+    n = d + 1
     tau = fem.stabilisation_tau(mesh.h, mu / rho, dt)
-    Me = fem.element_mass(area)
+    Me = fem.element_mass(area, n)
     Ke = fem.element_viscous(area, grad, mu)
     Le = fem.element_laplace(area, grad)
-    M2 = np.zeros((len(area), 6, 6))
-    M2[:, 0::2, 0::2] = Me
-    M2[:, 1::2, 1::2] = Me
+    Md = np.zeros((len(area), n * d, n * d))        # the mass matrix of each velocity component
+    for a in range(d):
+        Md[:, a::d, a::d] = Me
 
     T = fem.Triplets
-    K = T(mesh, Ke, 2, 2).petsc(comm)
-    M = T(mesh, rho * M2, 2, 2).petsc(comm)
-    G = T(mesh, fem.element_gradient(area, grad), 2, 1).petsc(comm)
-    C = T(mesh, fem.element_divergence(area, grad), 1, 2).petsc(comm)
+    K = T(mesh, Ke, d, d).petsc(comm)
+    M = T(mesh, rho * Md, d, d).petsc(comm)
+    G = T(mesh, fem.element_gradient(area, grad), d, 1).petsc(comm)
+    C = T(mesh, fem.element_divergence(area, grad), 1, d).petsc(comm)
     S = T(mesh, tau[:, None, None] * Le, 1, 1).petsc(comm)
-    S_Pi = T(mesh, fem.element_stab_projection(area, grad, tau), 1, 2).petsc(comm)
+    S_Pi = T(mesh, fem.element_stab_projection(area, grad, tau), 1, d).petsc(comm)
 
-    vfix = bc.vel_dof_mask(len(mesh.points))
-    Av, v_lift = T(mesh, rho * M2 + th_v * dt * Ke, 2, 2).eliminate(vfix, vfix)
+    vfix = bc.vel_dof_mask(len(mesh.points), d)
+    Av, v_lift = T(mesh, rho * Md + th_v * dt * Ke, d, d).eliminate(vfix, vfix)
     pfix = bc.p_mask(len(mesh.points))
     Ap, p_lift = T(mesh, th_p * dt * Le + tau[:, None, None] * Le, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
@@ -150,7 +152,7 @@ def build_operators(mesh, bc, case, dt):
     ksp_p = fem.lu_solver(comm, Ap.petsc(comm), "p_")
 
     ml = np.zeros(len(mesh.points))
-    np.add.at(ml, mesh.cells, fem.element_lumped_mass(area))
+    np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
     return Operators(K, G, C, S, S_Pi, M, v_lift.petsc(comm), p_lift.petsc(comm), ksp_v, ksp_p,
                      ml[:mesh.n_own_nodes].copy())
 
@@ -232,6 +234,7 @@ class Solver:
     def __init__(self, mesh, case):
         self.mesh, self.case = mesh, case
         self.comm = mesh.comm
+        d = mesh.dim
         self.rho = case["fluid"]["density"]
         self.mu = case["fluid"]["viscosity"]
         self.theta = case["solver"]["theta_pressure"]
@@ -246,24 +249,24 @@ class Solver:
         self.ops = build_operators(mesh, self.bc, case, self.dt)
         self.migrator = Migrator(mesh)
         self.node_cell = np.zeros(len(mesh.points), dtype=np.int64)   # a local cell of each node
-        self.node_cell[mesh.cells[::-1].ravel()] = np.repeat(np.arange(len(mesh.cells))[::-1], 3)
+        self.node_cell[mesh.cells[::-1].ravel()] = np.repeat(np.arange(len(mesh.cells))[::-1], d + 1)
         self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
-        np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, 3))
+        np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
         self.counters = Counters()
         self.timer = Timer(self.counters)
         # work fields
-        self.A = Nodal(mesh, 2)
-        self.Pi = Nodal(mesh, 2)
-        self.dVhh = Nodal(mesh, 2)
-        self.dV = Nodal(mesh, 2)
-        self.Vt = Nodal(mesh, 2)
-        self.dPi = Nodal(mesh, 2)
-        self.corr = Nodal(mesh, 2)
+        self.A = Nodal(mesh, d)
+        self.Pi = Nodal(mesh, d)
+        self.dVhh = Nodal(mesh, d)
+        self.dV = Nodal(mesh, d)
+        self.Vt = Nodal(mesh, d)
+        self.dPi = Nodal(mesh, d)
+        self.corr = Nodal(mesh, d)
         self.grad_free = np.ones((len(mesh.points), 1))     # 0 at Dirichlet velocity nodes
         self.grad_free[self.bc.vel_nodes] = 0.0
-        self.arrival_kick = np.zeros((len(mesh.points), 2))  # the arrival half, for step VII
+        self.arrival_kick = np.zeros((len(mesh.points), d))  # the arrival half, for step VII
         self.dp = Nodal(mesh, 1)
-        self.work2 = Nodal(mesh, 2)
+        self.work2 = Nodal(mesh, d)
         self.blend = self.pressure_gradient == "blend"
         if self.blend:
             self.blend_cfl = case["solver"]["blend_cfl"]
@@ -276,25 +279,24 @@ class Solver:
         self.fix_p = self.ops.C.createVecLeft()
         self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
                              mesh.ghost_nodes.astype(PETSc.IntType), NMOM)
-        self.ml2 = np.repeat(self.ops.ml, 2)
+        self.ml2 = np.repeat(self.ops.ml, d)
         vn = self.bc.vel_nodes
-        self.vdof_own = np.concatenate([2 * vn[vn < mesh.n_own_nodes], 2 * vn[vn < mesh.n_own_nodes] + 1])
+        self.vdof_own = np.concatenate([d * vn[vn < mesh.n_own_nodes] + a for a in range(d)])
         self.vn_own = vn < mesh.n_own_nodes
         self.pn_own = self.bc.p_nodes < mesh.n_own_nodes
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self):
         mesh = self.mesh
-        V, p = Nodal(mesh, 2), Nodal(mesh, 1)
-        ex, ey = self.case["initial"]["velocity"]
-        x, y = mesh.points.T
-        V.a[:, 0] = evaluate(ex, x, y, 0.0)
-        V.a[:, 1] = evaluate(ey, x, y, 0.0)
+        V, p = Nodal(mesh, mesh.dim), Nodal(mesh, 1)
+        ev = self.case["initial"]["velocity"]
+        for a, e in enumerate(ev):
+            V.a[:, a] = evaluate_at(e, mesh.points, 0.0)
         require_finite(self.comm, V.a, mesh.points, mesh.node_mid,
-                       self.case.get("source", "the case"), "initial.velocity", (ex, ey), 0.0)
+                       self.case.get("source", "the case"), "initial.velocity", tuple(ev), 0.0)
         V.a[self.bc.vel_nodes] = self.bc.velocity(mesh, 0.0)
         ep = self.case["initial"]["pressure"]
-        p.a[:, 0] = evaluate(ep, x, y, 0.0)
+        p.a[:, 0] = evaluate_at(ep, mesh.points, 0.0)
         require_finite(self.comm, p.a, mesh.points, mesh.node_mid,
                        self.case.get("source", "the case"), "initial.pressure", (ep,), 0.0)
         if self.bc.pinned:      # the pressure is fixed to 0 at mesh node 0: shift to match
@@ -346,7 +348,7 @@ class Solver:
                 w = 1.0 if self.pressure_gradient == "path" else 0.0
             wv = 1.0 if self.viscous_on_path else 0.0              # K V^n along the path or not
             with self.KV as kv:
-                self.A.own[:] = -(wv * kv.reshape(-1, 2) + w * self.Pi.own) / (rho * ops.ml[:, None])
+                self.A.own[:] = -(wv * kv.reshape(-1, self.mesh.dim) + w * self.Pi.own) / (rho * ops.ml[:, None])
             self.Pi.own[:] /= ops.ml[:, None]
             self.Pi.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
@@ -526,27 +528,25 @@ class Solver:
         c = self.cell_cfl(s.V)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            x, y = m.points[i]
             msg = (f"velocity or pressure is not finite (NaN/Inf) at mesh node {int(m.node_mid[i])} "
-                   f"at ({x:.4g}, {y:.4g}) and {int(bad.sum())} other owned node(s) of rank {comm.rank}")
+                   f"at {point_str(m.points[i])} and {int(bad.sum())} other owned node(s) of rank {comm.rank}")
         elif len(c) and c.max() > max_cfl:
             j = int(np.argmax(c))
-            x, y = m.points[m.cells[j]].mean(axis=0)
             msg = (f"max CFL {c[j]:.3g} exceeds time.max_cfl = {max_cfl:g} in mesh cell "
-                   f"{int(m.cell_gid[j])} at ({x:.4g}, {y:.4g})")
+                   f"{int(m.cell_gid[j])} at {point_str(m.points[m.cells[j]].mean(axis=0))}")
         else:
             pt = s.parts
             first, counts = P.audit(pt.x, pt.cell, m.bary, m.n_own_cells, 1e-9)
             pmin = self.pc["min_per_subelement"]
             if first >= 0:
-                x, y = pt.x[first]
                 where = (f"outside its cell {int(m.cell_gid[pt.cell[first]])}"
                          if 0 <= pt.cell[first] < m.n_own_cells else "in a cell this rank does not own")
-                msg = f"particle {int(pt.pid[first])} at ({x:.6g}, {y:.6g}) is {where} (rank {comm.rank})"
+                msg = (f"particle {int(pt.pid[first])} at {point_str(pt.x[first], '.6g')} is {where} "
+                       f"(rank {comm.rank})")
             elif len(counts) and counts.min() < pmin:
                 j, k = np.unravel_index(int(np.argmin(counts)), counts.shape)
-                x, y = m.points[m.cells[j]].mean(axis=0)
-                msg = (f"sub-element {k} of mesh cell {int(m.cell_gid[j])} near ({x:.4g}, {y:.4g}) holds "
+                msg = (f"sub-element {k} of mesh cell {int(m.cell_gid[j])} near "
+                       f"{point_str(m.points[m.cells[j]].mean(axis=0))} holds "
                        f"{int(counts[j, k])} particle(s) after reseeding "
                        f"(particles.min_per_subelement = {pmin})")
         msgs = comm.allgather(msg)

@@ -1,13 +1,13 @@
 """Field output for ParaView: an XDMF 3 time series over one HDF5 file, written by all ranks.
 
-  fields.h5    /mesh/points (N, 2), /mesh/cells (Nc, 3)      written once, mesh (file) numbering
-               /step_<n>/velocity (N, 3), pressure (N,), vorticity (N,)    one group per output
+  fields.h5    /mesh/points (N, d), /mesh/cells (Nc, d + 1)  written once, mesh (file) numbering
+               /step_<n>/velocity (N, 3), pressure (N,), vorticity (N,) in 2D, (N, 3) in 3D
   fields.xdmf  a temporal collection of those groups (rewritten after every output)
   particles.h5 / particles.xdmf (output.particles = true): /step_<n>/x (Np, 3), v (Np, 3), id
                as a Polyvertex point cloud per output
 
 Every rank writes its block of every dataset (h5.py), so no rank ever holds the whole mesh.
-Velocity has a zero third component because ParaView's vector filters expect three.
+In 2D velocity has a zero third component because ParaView's vector filters expect three.
 Open fields.xdmf in ParaView with the "Xdmf3 Reader" (or "Xdmf3 Reader (Top Level Partition)"),
 or read it with meshio.xdmf.TimeSeriesReader.
 """
@@ -18,6 +18,7 @@ import numpy as np
 from petsc4py import PETSc
 
 from . import h5
+from .simplex import XDMF_TOPOLOGY
 from .io import write_atomic
 from .parallel import block, block_rank, exchange, ghost_vec, records, sum_ghosts
 
@@ -30,25 +31,34 @@ def _node_block(comm, mesh, values):
     return block(mesh.n_nodes, comm.size, comm.rank)[0], r["val"][np.argsort(r["mid"])]
 
 
+def cell_vorticity(grad, Vc):
+    """Curl of the P1 velocity per cell from its gradients (nc, d + 1, d) and vertex velocities
+    Vc (nc, d + 1, d): dv/dx - du/dy (nc, 1) in 2D, the vector (nc, 3) in 3D."""
+    if grad.shape[2] == 2:
+        return (grad[:, :, 0] * Vc[:, :, 1] - grad[:, :, 1] * Vc[:, :, 0]).sum(axis=1)[:, None]
+    return np.cross(grad, Vc).sum(axis=1)
+
+
 def nodal_vorticity(mesh, V):
-    """Vorticity dv/dx - du/dy per node: the area-weighted mean of the cell values around it."""
+    """Vorticity per node (n,) in 2D, (n, 3) in 3D: the volume-weighted mean of the cell values
+    around it."""
     nco = mesh.n_own_cells
-    g = mesh.grad[:nco]
-    Vc = V[mesh.cells[:nco]]                                     # (nco, 3, 2)
-    w = (g[:, :, 0] * Vc[:, :, 1] - g[:, :, 1] * Vc[:, :, 0]).sum(axis=1)
+    w = cell_vorticity(mesh.grad[:nco], V[mesh.cells[:nco]])
+    nw, nv = w.shape[1], mesh.cells.shape[1]
     acc = ghost_vec(mesh.comm, mesh.n_own_nodes, mesh.n_nodes,
-                    mesh.ghost_nodes.astype(PETSc.IntType), 2)
+                    mesh.ghost_nodes.astype(PETSc.IntType), nw + 1)
     with acc.localForm() as lf:
-        a = lf.getArray().reshape(-1, 2)
+        a = lf.getArray().reshape(-1, nw + 1)
         a[:] = 0.0
-        np.add.at(a[:, 0], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco] * w, 3))
-        np.add.at(a[:, 1], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco], 3))
+        for k in range(nw):
+            np.add.at(a[:, k], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco] * w[:, k], nv))
+        np.add.at(a[:, nw], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco], nv))
     sum_ghosts(acc)
     with acc.localForm() as lf:
-        a = lf.getArray().reshape(-1, 2)
-        out = a[:, 0] / a[:, 1]
+        a = lf.getArray().reshape(-1, nw + 1)
+        out = a[:, :nw] / a[:, nw:]
     acc.destroy()
-    return out
+    return out[:, 0] if nw == 1 else out
 
 
 def _item(path, dims, kind):
@@ -120,8 +130,9 @@ class FieldSeries:
         """Append the fields (and particles) of state s; collective."""
         comm, mesh = self.comm, self.mesh
         g = f"step_{s.step:08d}"
+        d = mesh.dim
         V3 = np.zeros((len(mesh.points), 3))
-        V3[:, :2] = s.V.a
+        V3[:, :d] = s.V.a
         lo, vb = _node_block(comm, mesh, V3)
         _, pb = _node_block(comm, mesh, s.p.a[:, 0])
         _, wb = _node_block(comm, mesh, nodal_vorticity(mesh, s.V.a))
@@ -139,7 +150,7 @@ class FieldSeries:
         if self.particles:
             pt = s.parts
             x3, v3 = np.zeros((len(pt), 3)), np.zeros((len(pt), 3))
-            x3[:, :2], v3[:, :2] = pt.x, pt.v
+            x3[:, :d], v3[:, :d] = pt.x, pt.v
             r = records(cell=mesh.cell_gid[pt.cell], pid=pt.pid, x=x3, v=v3)
             r = exchange(comm, block_rank(r["cell"], mesh.n_cells, comm.size), r)
             r = r[np.lexsort((r["pid"], r["cell"]))]
@@ -161,14 +172,16 @@ class FieldSeries:
     def _write_xdmf(self):
         if self.comm.rank != 0:
             return
-        N, Nc = self.mesh.n_nodes, self.mesh.n_cells
+        N, Nc, d = self.mesh.n_nodes, self.mesh.n_cells, self.mesh.dim
         f = os.path.basename(self.path)
-        topo = (f'<Topology TopologyType="Triangle" NumberOfElements="{Nc}" NodesPerElement="3">'
-                f'{_item(f"{f}:/mesh/cells", (Nc, 3), "i")}</Topology>\n'
-                f'   <Geometry GeometryType="XY">{_item(f"{f}:/mesh/points", (N, 2), "f")}</Geometry>')
+        topo = (f'<Topology TopologyType="{XDMF_TOPOLOGY[d]}" NumberOfElements="{Nc}" '
+                f'NodesPerElement="{d + 1}">{_item(f"{f}:/mesh/cells", (Nc, d + 1), "i")}</Topology>\n'
+                f'   <Geometry GeometryType="{"XY" if d == 2 else "XYZ"}">'
+                f'{_item(f"{f}:/mesh/points", (N, d), "f")}</Geometry>')
+        wdims = (N,) if d == 2 else (N, 3)
         grids = [_grid(step, t, topo, [("velocity", f"{f}:/step_{step:08d}/velocity", (N, 3), "f"),
                                        ("pressure", f"{f}:/step_{step:08d}/pressure", (N,), "f"),
-                                       ("vorticity", f"{f}:/step_{step:08d}/vorticity", (N,), "f")])
+                                       ("vorticity", f"{f}:/step_{step:08d}/vorticity", wdims, "f")])
                  for step, t, _ in self.entries]
         write_atomic(self.xdmf, _document("fields", grids))
         if self.particles:
