@@ -69,6 +69,8 @@ SCHEMA = {
         "reference_velocity": (float, 1.0),
         "reference_length": (float, 1.0),  # 2D coefficients 2 F / (rho U^2 L); and St = f L / U
         "reference_area": (float, 1.0),    # 3D coefficients 2 F / (rho U^2 A)
+        "pressure_points": (list, []),     # [[x, y(, z)], ...]: p there every step (pressure.csv);
+                                           # with two points, Delta p = p_0 - p_1 in the summary
         "average_from": (float, 0.0),     # start of the averaging window (time)
         "smooth_time": (float, 0.0),      # averaging of the signal for maxima; 0: 0.05 L_ref/U_ref
     },
@@ -289,6 +291,11 @@ def validate(raw, source="<case>"):
     for b in case["forces"]["boundaries"]:
         if b not in case["boundary"]:
             raise CaseError(f"{source}: forces.boundaries names {b!r}, which has no [boundary.{b}]")
+    for k, pt in enumerate(case["forces"]["pressure_points"]):
+        if (not isinstance(pt, list) or len(pt) not in (2, 3)
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pt)):
+            raise CaseError(f"{source}: forces.pressure_points[{k}] = {pt!r}: expected [x, y] or "
+                            "[x, y, z] (numbers)")
     for k in ("reference_velocity", "reference_length", "reference_area"):
         if not case["forces"][k] > 0:
             raise CaseError(f"{source}: forces.{k} must be positive")

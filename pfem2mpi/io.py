@@ -78,6 +78,13 @@ def ForceLog(out_dir, boundary, rows=None, dim=2):
     return CsvLog(os.path.join(out_dir, f"forces_{boundary}.csv"), FORCE_HEADER[dim], {0}, rows)
 
 
+def PressureLog(out_dir, n, rows=None):
+    """pressure.csv: step,time,p_0,...,p_{n-1}[,dp]: the pressure at forces.pressure_points
+    (dp = p_0 - p_1 when there are two)."""
+    header = ["step", "time"] + [f"p_{k}" for k in range(n)] + (["dp"] if n == 2 else [])
+    return CsvLog(os.path.join(out_dir, "pressure.csv"), header, {0}, rows)
+
+
 def StepLog(out_dir, rows=None):
     """steps.csv: step,time,cfl_max,cfl_mean,particles for every step."""
     return CsvLog(os.path.join(out_dir, "steps.csv"),

@@ -134,3 +134,9 @@ def fetch(comm, ids, lo, values):
     out = np.empty((len(ids),) + values.shape[1:], dtype=values.dtype)
     out[back["at"]] = back["value"]
     return out
+
+
+def peak_rss_mb():
+    """This process's peak resident memory so far, MB (Linux reports ru_maxrss in KB)."""
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

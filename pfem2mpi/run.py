@@ -11,7 +11,8 @@ from . import checkpoint, io, xdmf
 from .config import PATH_CFL
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
-from .parallel import RunError, log, on_root
+from .parallel import RunError, log, on_root, peak_rss_mb
+from .probes import PressureProbes
 from .solver import Solver
 
 
@@ -136,9 +137,14 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     qref = 0.5 * rho * fc["reference_velocity"] ** 2 * (fc["reference_length"] if d == 2
                                                           else fc["reference_area"])
     bodies = {b: ForceBoundary(mesh, mesh.boundary_nodes(b)) for b in fc["boundaries"]}
+    probes = (PressureProbes(mesh, fc["pressure_points"], case.get("source", "the case"))
+              if fc["pressure_points"] else None)
     logs = on_root(comm, lambda: dict(
         {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}"), d) for b in bodies},
-        steps=io.StepLog(out_dir, hist.get("steps")))) or {}
+        steps=io.StepLog(out_dir, hist.get("steps")),
+        **({"pressure": io.PressureLog(out_dir, len(probes.points), hist.get("pressure"))}
+           if probes else {}))) or {}
+    dp_hist = [(r[1], r[4]) for r in hist.get("pressure", [])] if probes and len(probes.points) == 2 else []
     icd = io.FORCE_HEADER[d].index("cd")
     history = {b: [(r[1], r[icd], r[icd + 1]) for r in hist.get(f"forces_{b}", [])] for b in bodies}
     cfl_rows = hist.get("steps", np.zeros((0, 5)))
@@ -206,6 +212,12 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
                     history[b].append((s.t, f[0] / qref, f[1] / qref))
                     if comm.rank == 0:
                         logs[f"forces_{b}"].add(s.step, s.t, *f, *(f / qref))
+                if probes:
+                    pv = probes.values(s.p.a[:, 0])
+                    dp = [pv[0] - pv[1]] if len(pv) == 2 else []
+                    dp_hist += [(s.t, dp[0])] if dp else []
+                    if comm.rank == 0:
+                        logs["pressure"].add(s.step, s.t, *pv, *dp)
             if (cmax > PATH_CFL >= cfl_max and case["solver"]["pressure_gradient"] == "path"
                     and comm.rank == 0):          # a warning: printed even with --quiet
                 print(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."
@@ -247,7 +259,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
             lg.close()
 
     loop_time = time.perf_counter() - loop0
-    summary = summarise(comm, case, mesh, solver, s, history, (cfl_max, cfl_hist),
+    summary = summarise(comm, case, mesh, solver, s, history, dp_hist, (cfl_max, cfl_hist),
                         (wall0, loop_time), first_step, substeps0,
                         ck_path if restart is not None else None, stopped)
     if comm.rank == 0:
@@ -258,7 +270,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     return summary
 
 
-def summarise(comm, case, mesh, solver, s, history, cfl, times, first_step, substeps0,
+def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_step, substeps0,
               restarted_from, stopped):
     """The run's summary (summary.json), the same on every rank (collective): sizes, steps,
     CFL, timings per stage, particle balance and counters, per-rank load, force statistics."""
@@ -299,7 +311,13 @@ def summarise(comm, case, mesh, solver, s, history, cfl, times, first_step, subs
             "seconds_per_stage": comm.allgather(dict(c.seconds))},
         "forces": stats,
         "reference": case.get("reference", {}),
+        "peak_rss_mb": comm.allgather(peak_rss_mb()),
     }
+    if dp_hist:
+        t, dp = np.array(dp_hist).T
+        sel = t >= fc["average_from"]
+        summary["delta_p"] = {"mean": float(dp[sel].mean()) if sel.any() else None,
+                              "last": float(dp[-1]), "window": [fc["average_from"], float(t[-1])]}
     summary["substeps_per_second_per_core"] = (   # this run's sub-steps over this run's seconds
         comm.allreduce(c.substeps - substeps0, op=MPI.SUM)
         / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
@@ -327,4 +345,13 @@ def report(summary):
             elif isinstance(r, (int, float)) and v is not None:
                 rs = f"   reference {r}  ({100 * (v - r) / r:+.2f}%)"
             lines.append(f"  {k:13s} {'-' if v is None else f'{v:.4f}':>9s}{rs}")
+    if summary.get("delta_p"):
+        v, r = summary["delta_p"]["mean"], ref.get("delta_p")
+        rs = ""
+        if isinstance(r, list) and v is not None:
+            rs = f"   reference [{r[0]}, {r[1]}]" + ("  ok" if r[0] <= v <= r[1] else "  outside")
+        elif isinstance(r, (int, float)) and v is not None:
+            rs = f"   reference {r}  ({100 * (v - r) / r:+.2f}%)"
+        lines.append(f"pressure difference over t >= {summary['delta_p']['window'][0]}:")
+        lines.append(f"  {'delta_p':13s} {'-' if v is None else f'{v:.5f}':>9s}{rs}")
     return "\n".join(lines)
