@@ -204,3 +204,16 @@ def test_3d_local_meshes_cover_and_hold_every_cell_of_their_nodes(box_gm, nparts
         assert np.isin(touching, m.cell_gid).all()
         assert np.allclose(m.points, gm.points[m.node_mid])
         assert np.array_equal(m.node_mid[m.cells], gm.cells[m.cell_gid])
+
+
+def test_pressure_probes_interpolate_a_linear_field_exactly(box_gm, cavity_gm):
+    from pfem2mpi.probes import PressureProbes
+    for gm, pts in ((box_gm, [[0.45, 0.2, 0.205], [0.55, 0.2, 0.105]]), (cavity_gm, [[0.3, 0.7], [0.5, 0.5]])):
+        m = local_meshes(gm, 1)[0]
+        g = np.arange(1, m.dim + 1) * 0.5
+        pr = PressureProbes(m, pts)
+        assert np.allclose(pr.values(m.points @ g), np.array(pts) @ g, atol=1e-12)
+    with pytest.raises(RunError, match=r"pressure_points\[1\] = \(2, 0.2, 0.1\) lies outside the mesh"):
+        PressureProbes(local_meshes(box_gm, 1)[0], [[0.1, 0.1, 0.1], [2.0, 0.2, 0.1]])
+    with pytest.raises(RunError, match=r"has 2 coordinates; the mesh is 3D"):
+        PressureProbes(local_meshes(box_gm, 1)[0], [[0.1, 0.1]])
