@@ -165,3 +165,35 @@ def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
     ksp.setFromOptions()
     ksp.setUp()
     return ksp
+
+
+# Above these sizes (global rows) the constant system is solved iteratively, with a
+# preconditioner built once per run; below, factorised once (lu_solver).  2D: always direct (the
+# factors of a P1 Laplacian grow like n log n).  3D: the factors fill in like n^(4/3) and more;
+# the thresholds are measured (README, Performance).
+DIRECT_MAX_ROWS = {"vel_": {2: None, 3: 0}, "p_": {2: None, 3: 150_000}}
+ITERATIVE = {"vel_": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
+             "p_": {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
+                    "ksp_rtol": 1e-10}}
+
+
+def constant_solver(comm, A, prefix, dim):
+    """The solver of a constant system: lu_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
+    the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
+    hypre's BoomerAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
+    always win."""
+    opts = PETSc.Options()
+    limit = DIRECT_MAX_ROWS[prefix][dim]
+    chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
+    if chosen or limit is None or A.getSize()[0] <= limit:
+        return lu_solver(comm, A, prefix)
+    for k, v in ITERATIVE[prefix].items():
+        if not opts.hasName(prefix + k):
+            opts[prefix + k] = v
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp.setInitialGuessNonzero(False)
+    ksp.setFromOptions()
+    ksp.setUp()
+    return ksp

@@ -148,8 +148,8 @@ def build_operators(mesh, bc, case, dt):
     for k, v in case["solver"]["petsc_options"].items():
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
             opts.setValue(k.lstrip("-"), v)
-    ksp_v = fem.lu_solver(comm, Av.petsc(comm), "vel_")
-    ksp_p = fem.lu_solver(comm, Ap.petsc(comm), "p_")
+    ksp_v = fem.constant_solver(comm, Av.petsc(comm), "vel_", d)
+    ksp_p = fem.constant_solver(comm, Ap.petsc(comm), "p_", d)
 
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))

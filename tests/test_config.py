@@ -72,6 +72,11 @@ def test_override_and_defaults(tmp_path):
     (["initial.pressure='x.real'"], "initial.pressure = 'x.real': 'x.real' (Attribute)"),
     (["initial.pressure=true"], "initial.pressure = True: expected a number or an expression"),
     (["mesh.max_cells=0"], "mesh.max_cells = 0: must be positive"),
+    (["boundary.lid.velocity=[1, 0, 0, 0]"], "boundary.lid.velocity = [1, 0, 0, 0]: expected [vx, vy] (2D) or [vx, vy, vz] (3D)"),
+    (["boundary.lid.velocity=[1, 0, 0]"], "boundary.walls.velocity has 2 components but boundary.lid.velocity has 3"),
+    (["initial.velocity=[0, 0, 0]"], "boundary.lid.velocity has 2 components but initial.velocity has 3"),
+    (["forces.pressure_points=[[0.1, 'a']]"], "forces.pressure_points[0] = [0.1, 'a']: expected [x, y] or [x, y, z] (numbers)"),
+    (["forces.reference_area=0"], "forces.reference_area must be positive"),
 ])
 def test_bad_values_name_the_problem(tmp_path, override, message):
     with pytest.raises(CaseError, match=re.escape(message)):
@@ -104,3 +109,18 @@ def test_set_mesh_file_replaces_the_generator_on_every_shipped_case(tmp_path, mo
         # and back: a generator replaces the file
         again = load_case(os.path.join(CASES, name), ["mesh.file='my.msh'", "mesh.generator='cavity'"])
         assert again["mesh"]["file"] is None and again["mesh"]["generator"] == "cavity"
+
+
+def test_three_component_velocities_and_the_mesh_dimension(tmp_path):
+    from pfem2mpi.config import check_dimension
+    from pfem2mpi.parallel import RunError
+    case = load_case(write(tmp_path, BASE), ["boundary.lid.velocity=[1, 0, 0]",
+                                             "boundary.walls.velocity=[0, 0, 0]"])
+    assert case["initial"]["velocity"] == ["0", "0", "0"]      # an omitted initial velocity: d zeros
+    check_dimension(case, 3, "'m.msh'")
+    with pytest.raises(RunError, match=re.escape("boundary.lid.velocity has 3 components but the mesh "
+                                                 "'m.msh' is 2D: give [vx, vy]")):
+        check_dimension(case, 2, "'m.msh'")
+    case2 = load_case(write(tmp_path, BASE))
+    with pytest.raises(RunError, match=re.escape("is 3D: give [vx, vy, vz]")):
+        check_dimension(case2, 3, "'m.msh'")
