@@ -149,19 +149,20 @@ def read_fields(run_dir, step=None):
 
 
 def probe(fields, xy):
-    """P1 interpolation of the saved nodal fields at points xy (m, 2); NaN outside the mesh."""
+    """P1 interpolation of the saved nodal fields at points xy (m, d); NaN outside the mesh.
+    Returns (velocity (m, d), pressure (m,))."""
     import numpy as np
-    p = fields["points"][fields["cells"]]                     # (nc, 3, 2)
-    out_v = np.full((len(xy), 2), np.nan)
+    from .simplex import cell_geometry
+    pts, cells = fields["points"], fields["cells"]
+    d = pts.shape[1]
+    _, bary, _, _ = cell_geometry(pts, cells)
+    out_v = np.full((len(xy), d), np.nan)
     out_p = np.full(len(xy), np.nan)
-    d = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
-    for k, (x, y) in enumerate(xy):
-        l1 = ((x - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (y - p[:, 0, 1])) / d
-        l2 = ((p[:, 1, 0] - p[:, 0, 0]) * (y - p[:, 0, 1]) - (x - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])) / d
-        lam = np.stack([1 - l1 - l2, l1, l2], axis=1)
+    for k, x in enumerate(np.asarray(xy, dtype=float)):
+        lam = bary[:, :, 0] + bary[:, :, 1:] @ x
         inside = np.flatnonzero(lam.min(axis=1) >= -1e-10)
         if len(inside):
             c = inside[0]
-            out_v[k] = lam[c] @ fields["velocity"][fields["cells"][c]]
-            out_p[k] = lam[c] @ fields["pressure"][fields["cells"][c]]
+            out_v[k] = lam[c] @ fields["velocity"][cells[c]]
+            out_p[k] = lam[c] @ fields["pressure"][cells[c]]
     return out_v, out_p
