@@ -1,14 +1,15 @@
 """Gmsh mesh generators for the pfem2mpi test cases.
 
-Every generator builds a 2D domain with the OpenCASCADE kernel, names its
-boundaries with 1D physical groups and the domain with the 2D physical group
-"fluid", meshes it with linear triangles (sizes set by gmsh size fields only)
-and writes an ASCII gmsh .msh file, format 4.1.
+Every generator builds a 2D or 3D domain with the OpenCASCADE kernel, names its boundaries
+with physical groups of dimension d - 1 (curves in 2D, surfaces in 3D) and the domain with the
+d-dimensional physical group "fluid", meshes it with linear simplices (3-node triangles in 2D,
+4-node tetrahedra with 3-node boundary triangles in 3D; sizes set by gmsh size fields only)
+and writes an ASCII gmsh .msh file, format 4.1, holding only the elements of physical groups.
 
     generate("dfg", {"size": 0.02}, "dfg.msh")
 
 Kinds (see each function's docstring for geometry, boundary names, params):
-"dfg", "cavity", "cylinder_box", "naca0012", "rectangle".
+2D "dfg", "cavity", "cylinder_box", "naca0012", "rectangle"; 3D "dfg3d", "cavity3d".
 
 Written for the gmsh 4.8 Python API (Debian). If gmsh is already initialized
 by the caller, the generator uses that session (and its global options are
@@ -117,12 +118,12 @@ def _rectangle(x0, y0, x1, y1):
     return occ.addCurveLoop(list(sides.values())), sides
 
 
-def _distance_threshold(curves, size_min, size_max, dist_min, dist_max):
-    """Size field: size_min within dist_min of `curves`, growing linearly to
-    size_max at dist_max and beyond. Returns the field tag."""
+def _distance_threshold(entities, size_min, size_max, dist_min, dist_max, dim=1):
+    """Size field: size_min within dist_min of `entities` (curves, dim 1, or surfaces, dim 2),
+    growing linearly to size_max at dist_max and beyond. Returns the field tag."""
     f = gmsh.model.mesh.field
     dist = f.add("Distance")
-    f.setNumbers(dist, "CurvesList", curves)
+    f.setNumbers(dist, {1: "CurvesList", 2: "SurfacesList"}[dim], entities)
     f.setNumber(dist, "NumPointsPerCurve", 200)  # called "Sampling" in gmsh >= 4.9
     thr = f.add("Threshold")
     f.setNumber(thr, "InField", dist)
@@ -133,27 +134,27 @@ def _distance_threshold(curves, size_min, size_max, dist_min, dist_max):
     return thr
 
 
-def _box(xmin, xmax, ymin, ymax, size_in, size_out, thickness):
-    """Size field: size_in inside the box, size_out farther than `thickness`
-    outside it, linear in between. Returns the field tag."""
+def _box(xmin, xmax, ymin, ymax, size_in, size_out, thickness, zmin=0.0, zmax=0.0):
+    """Size field: size_in inside the box (z in [zmin, zmax]: a plane rectangle by default),
+    size_out farther than `thickness` outside it, linear in between. Returns the field tag."""
     f = gmsh.model.mesh.field
     box = f.add("Box")
     for key, value in [("XMin", xmin), ("XMax", xmax), ("YMin", ymin),
-                       ("YMax", ymax), ("VIn", size_in), ("VOut", size_out),
-                       ("Thickness", thickness)]:
+                       ("YMax", ymax), ("ZMin", zmin), ("ZMax", zmax),
+                       ("VIn", size_in), ("VOut", size_out), ("Thickness", thickness)]:
         f.setNumber(box, key, value)
     return box
 
 
-def _mesh_and_write(surface, groups, fields, path, max_cells=None):
-    """Name the physical groups (groups: name -> curve tags, plus `surface`
-    as "fluid"), mesh with the minimum of `fields` as the only size source,
-    and write `path` atomically as msh 4.1 ASCII."""
+def _mesh_and_write(domain, groups, fields, path, max_cells=None, dim=2):
+    """Name the physical groups (groups: name -> tags of (dim - 1)-entities, the boundary; plus
+    the dim-entity `domain` as "fluid"), mesh in `dim` dimensions with the minimum of `fields`
+    as the only size source, and write `path` atomically as msh 4.1 ASCII."""
     model = gmsh.model
     model.occ.synchronize()
-    for name, curves in groups.items():
-        model.setPhysicalName(1, model.addPhysicalGroup(1, curves), name)
-    model.setPhysicalName(2, model.addPhysicalGroup(2, [surface]), "fluid")
+    for name, entities in groups.items():
+        model.setPhysicalName(dim - 1, model.addPhysicalGroup(dim - 1, entities), name)
+    model.setPhysicalName(dim, model.addPhysicalGroup(dim, [domain]), "fluid")
 
     f = model.mesh.field
     size = f.add("Min")
@@ -163,11 +164,12 @@ def _mesh_and_write(surface, groups, fields, path, max_cells=None):
     for key, value in [
             ("Mesh.MeshSizeExtendFromBoundary", 0), ("Mesh.MeshSizeFromPoints", 0),
             ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.Algorithm", 6),  # Frontal-Delaunay
+            ("Mesh.Algorithm3D", 1), ("Mesh.Optimize", 1),  # Delaunay, then tet optimization
             ("Mesh.RecombineAll", 0), ("Mesh.ElementOrder", 1),
             ("General.NumThreads", 1), ("Mesh.SaveAll", 0),
             ("Mesh.MshFileVersion", 4.1), ("Mesh.Binary", 0)]:
         gmsh.option.setNumber(key, value)
-    generate_2d(max_cells, "the generated mesh")
+    generate_mesh(max_cells, "the generated mesh", dim=dim)
 
     # gmsh picks the format from the extension, so the temporary name must
     # end in ".msh" (a bare "path.tmp" is rejected: "Unknown output file format")
@@ -177,28 +179,40 @@ def _mesh_and_write(surface, groups, fields, path, max_cells=None):
 
 
 class TooLarge(ValueError):
-    """The mesh asked for would have more triangles than mesh.max_cells."""
+    """The mesh asked for would have more cells (triangles, tetrahedra) than mesh.max_cells."""
 
 
-def _triangles():
-    return sum(len(t) for t in gmsh.model.mesh.getElements(2)[1])
+CELLS = {2: "triangles", 3: "tetrahedra"}
 
 
-def estimate_triangles(size_factor=1.0, target=2000):
-    """Triangles the current model's 2D mesh would have, estimated without making it: the
-    model is meshed with all sizes scaled by F = 2^16, 2^15, ... (Mesh.MeshSizeFactor) until a
-    mesh has `target` triangles, and the count scales as F^2 (within 3% of the real count on
-    every generator here, in 0.02-0.3 s).  A mesh whose count does not follow the factor
-    (transfinite or extruded surfaces) counts as it is.  Returns (estimate, whether the real
-    mesh is in place: already meshed, or F reached 1)."""
+def _cells(dim):
+    return sum(len(t) for t in gmsh.model.mesh.getElements(dim)[1])
+
+
+TARGET = {2: 2000, 3: 8000}    # cells of the coarse mesh an estimate scales up
+
+
+def estimate_cells(size_factor=1.0, target=None, dim=2):
+    """Cells (triangles for dim 2, tetrahedra for dim 3) the current model's mesh would have,
+    estimated without making it: the model is meshed with all sizes scaled by F = 2^16, 2^15, ...
+    (Mesh.MeshSizeFactor) until a mesh has `target` cells (TARGET[dim]), and the count scales
+    as F^dim: in 2D within 3% of the real count on every generator here, in 0.02-0.3 s.  In 3D
+    the count of a coarse mesh grows by 6-7.6, not 8, when the sizes are halved (the layer of
+    cells along the boundary), and F^3 alone overestimates by up to 30%: the count is taken as
+    a F^-3 + b F^-2, fitted to the last two meshes (within -8%..+1% of the real count on the
+    3D generators, checked from 9k to 360k tetrahedra; 1-7 s).  A mesh whose count does not
+    follow the factor (transfinite or extruded entities) counts as it is.  Returns (estimate,
+    whether the real mesh is in place: already meshed, or F reached 1)."""
     model = gmsh.model
-    if _triangles():                    # a .geo file that meshes itself ("Mesh 2;")
-        return _triangles(), True
+    if target is None:
+        target = TARGET[dim]
+    if _cells(dim):                     # a .geo file that meshes itself ("Mesh 2;")
+        return _cells(dim), True
     F, prev = 2.0 ** 16, None
     while True:
         gmsh.option.setNumber("Mesh.MeshSizeFactor", F * size_factor)
-        model.mesh.generate(2)
-        n = _triangles()
+        model.mesh.generate(dim)
+        n = _cells(dim)
         if n >= target or F <= 1.0:
             break
         model.mesh.clear()
@@ -208,34 +222,54 @@ def estimate_triangles(size_factor=1.0, target=2000):
         model.mesh.clear()
         if prev is None:                # the first mesh is already large: see how it scales
             gmsh.option.setNumber("Mesh.MeshSizeFactor", 2.0 * F * size_factor)
-            model.mesh.generate(2)
-            prev = _triangles()
+            model.mesh.generate(dim)
+            prev = _cells(dim)
             model.mesh.clear()
     gmsh.option.setNumber("Mesh.MeshSizeFactor", size_factor)
-    if not done and prev > n / 2:       # the count does not follow the sizes
+    if done:
+        return n, True
+    if prev > n / 2 ** (dim - 1):       # the count does not follow the sizes
         return n, False
-    return (n if done else n * F * F), done
+    if dim == 3:                        # n = A + B at F, prev = A / 8 + B / 4 at 2 F
+        b = 8 * prev - n
+        return (n - b) * F ** 3 + b * F ** 2, False
+    return n * F ** dim, False
 
 
-def generate_2d(max_cells, what, size_factor=1.0):
-    """Mesh the current model in 2D, refusing (TooLarge) one estimated above max_cells
-    triangles; says so when a large one is on its way (rank 0 alone meshes)."""
+def estimate_triangles(size_factor=1.0, target=2000):
+    """estimate_cells in 2D (the name before 3D)."""
+    return estimate_cells(size_factor, target, dim=2)
+
+
+def generate_mesh(max_cells, what, size_factor=1.0, dim=None):
+    """Mesh the current model in `dim` dimensions (None: the model's dimension, 2 or 3),
+    refusing (TooLarge) one estimated above max_cells cells (triangles, tetrahedra); says so
+    when a large one is on its way (rank 0 alone meshes)."""
     import time
-    estimate, done = estimate_triangles(size_factor)
+    if dim is None:
+        dim = 3 if gmsh.model.getDimension() == 3 else 2
+    estimate, done = estimate_cells(size_factor, dim=dim)
     if max_cells is not None and estimate > max_cells:
-        raise TooLarge(f"{what}: the mesh would have about {estimate:.3g} triangles, more than "
-                       f"mesh.max_cells = {max_cells}: check the sizes (or raise mesh.max_cells)")
+        raise TooLarge(f"{what}: the mesh would have about {estimate:.3g} {CELLS[dim]}, more "
+                       f"than mesh.max_cells = {max_cells}: check the sizes (or raise "
+                       f"mesh.max_cells)")
     if done:
         return
     t0 = time.perf_counter()
-    if estimate > LARGE:
-        print(f"pfem2mpi: gmsh is meshing about {estimate:.3g} triangles ({what})", flush=True)
-    gmsh.model.mesh.generate(2)
-    if estimate > LARGE:
+    if estimate > LARGE[dim]:
+        print(f"pfem2mpi: gmsh is meshing about {estimate:.3g} {CELLS[dim]} ({what})", flush=True)
+    gmsh.model.mesh.generate(dim)
+    if estimate > LARGE[dim]:
         print(f"pfem2mpi: gmsh made the mesh in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
-LARGE = 200_000     # triangles: about 5 s of gmsh on one core; announced
+def generate_2d(max_cells, what, size_factor=1.0):
+    """generate_mesh in 2D (the name before 3D)."""
+    generate_mesh(max_cells, what, size_factor, dim=2)
+
+
+# cells announced before meshing: about 5 s of gmsh on one core
+LARGE = {2: 200_000, 3: 70_000}
 
 
 # --------------------------------------------------------------------------
@@ -387,6 +421,69 @@ def naca0012(params, path, max_cells=None):
         _mesh_and_write(surface, groups, fields, path, max_cells)
 
 
+def _planar_faces(axis, value, tol=1e-6):
+    """The model's surfaces lying in the plane x_axis = value (after synchronize)."""
+    faces = []
+    for _, tag in gmsh.model.getEntities(2):
+        box = gmsh.model.getBoundingBox(2, tag)
+        if abs(box[axis] - value) < tol and abs(box[axis + 3] - value) < tol:
+            faces.append(tag)
+    return faces
+
+
+def dfg3d(params, path, max_cells=None):
+    """Schafer-Turek DFG 3D benchmark (3D-1Z/2Z): channel [0,2.5]x[0,0.41]x[0,0.41] minus the
+    cylinder of diameter 0.1, axis along z at (x, y) = (0.5, 0.2), through the full height.
+
+    Names (surfaces): "inlet" (x=0), "outlet" (x=2.5), "walls" (y=0, y=0.41, z=0, z=0.41),
+    "cylinder" (its lateral surface); the volume is "fluid".
+    Params: size (far field, 0.05), cylinder_size (size/2.5),
+    wake_size (box x in [0.4,1.3], y in [0.1,0.3], all z; size/2).
+    The size is cylinder_size up to distance 0.05 from the cylinder, growing to size at
+    distance 0.2; wake_size grows to size within 0.1 of the box.
+    Defaults give 47,745 tetrahedra (about 4 s of gmsh); the count goes as size^-3.
+    """
+    p = _params("dfg3d", params, size=0.05, cylinder_size=None, wake_size=None)
+    size = p["size"]
+    cylinder_size = p["cylinder_size"] or size / 2.5
+    wake_size = p["wake_size"] or size / 2
+    L, H = 2.5, 0.41
+    with _new_model("dfg3d"):
+        occ = gmsh.model.occ
+        box = occ.addBox(0.0, 0.0, 0.0, L, H, H)
+        cylinder = occ.addCylinder(0.5, 0.2, 0.0, 0.0, 0.0, H, 0.05)
+        (volume,), _ = occ.cut([(3, box)], [(3, cylinder)])
+        occ.synchronize()
+        groups = {"inlet": _planar_faces(0, 0.0), "outlet": _planar_faces(0, L),
+                  "walls": _planar_faces(1, 0.0) + _planar_faces(1, H)
+                  + _planar_faces(2, 0.0) + _planar_faces(2, H)}
+        named = {t for tags in groups.values() for t in tags}
+        groups["cylinder"] = [t for _, t in gmsh.model.getEntities(2) if t not in named]
+        fields = [_distance_threshold(groups["cylinder"], cylinder_size, size, 0.05, 0.2, dim=2),
+                  _box(0.4, 1.3, 0.1, 0.3, wake_size, size, 0.1, zmin=0.0, zmax=H)]
+        _mesh_and_write(volume[1], groups, fields, path, max_cells, dim=3)
+
+
+def cavity3d(params, path, max_cells=None):
+    """Lid-driven cavity in 3D: unit cube [0,1]^3.
+
+    Names (surfaces): "lid" (y=1), "walls" (x=0, x=1, y=0, z=0, z=1); the volume is "fluid".
+    Params: size (0.05), wall_size (size at all six faces, default size;
+    grows linearly to `size` at distance 0.2 from the faces).
+    """
+    p = _params("cavity3d", params, size=0.05, wall_size=None)
+    size = p["size"]
+    wall_size = p["wall_size"] or size
+    with _new_model("cavity3d"):
+        volume = gmsh.model.occ.addBox(0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
+        gmsh.model.occ.synchronize()
+        lid = _planar_faces(1, 1.0)
+        faces = [t for _, t in gmsh.model.getEntities(2)]
+        groups = {"lid": lid, "walls": [t for t in faces if t not in lid]}
+        fields = [_distance_threshold(faces, wall_size, size, 0.0, 0.2, dim=2)]
+        _mesh_and_write(volume, groups, fields, path, max_cells, dim=3)
+
+
 # --------------------------------------------------------------------------
 # public API
 
@@ -396,12 +493,14 @@ GENERATORS = {
     "cylinder_box": cylinder_box,
     "naca0012": naca0012,
     "rectangle": rectangle,
+    "dfg3d": dfg3d,
+    "cavity3d": cavity3d,
 }
 
 
 def generate(kind, params, path, max_cells=None):
     """Write the mesh `kind` (a key of GENERATORS) with `params` to `path`; TooLarge if it would
-    have more than max_cells triangles."""
+    have more than max_cells cells (triangles in 2D, tetrahedra in 3D)."""
     if kind not in GENERATORS:
         raise ValueError(f"unknown mesh kind {kind!r}; valid kinds: {', '.join(GENERATORS)}")
     try:
