@@ -201,3 +201,197 @@ def test_cylinder_box_extents(tmp_path):
     assert xy[:, 0].min() == pytest.approx(-8.0) and xy[:, 1].max() == pytest.approx(9.0)
     with pytest.raises(ValueError, match="half_width"):
         geometry.generate("cylinder_box", {"half_width": 1.0}, str(tmp_path / "x.msh"))
+
+
+# --------------------------------------------------------------------------------- 3D kinds
+
+DFG3D_VOLUME = 2.5 * 0.41 * 0.41 - math.pi * 0.05**2 * 0.41
+# kind: (params, {boundary name: exact area}, exact volume); each mesh takes about 2-7 s and is
+# big enough (65k, 72k tetrahedra) that the estimate before it is an extrapolation, not the mesh
+CASES_3D = {
+    "dfg3d": ({"size": 0.045},
+              {"inlet": 0.41**2, "outlet": 0.41**2,
+               "walls": 4 * 2.5 * 0.41 - 2 * math.pi * 0.05**2,
+               "cylinder": math.pi * 0.1 * 0.41}, DFG3D_VOLUME),
+    "cavity3d": ({"size": 0.04}, {"lid": 1.0, "walls": 5.0}, 1.0),
+}
+
+
+def read_mesh_3d(path):
+    """(physical names {dim: set}, element types {dim: set} over the whole mesh, tetrahedra
+    (node indices), node coordinates (n, 3), {surface name: triangles (node indices)}, the
+    minimum signed inverse condition number of the tetrahedra (gmsh's AnalyseMeshQuality: gmsh
+    4.8 has no mesh.getElementQualities))."""
+    gmsh.initialize(readConfigFiles=False)
+    gmsh.option.setNumber("General.Terminal", 0)
+    try:
+        gmsh.open(str(path))
+        tags, xyz, _ = gmsh.model.mesh.getNodes()
+        index = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(len(tags))
+        names = {d: set() for d in range(4)}
+        faces = {}
+        for dim, ptag in gmsh.model.getPhysicalGroups():
+            name = gmsh.model.getPhysicalName(dim, ptag)
+            names[dim].add(name)
+            if dim == 2:
+                tri = [np.asarray(gmsh.model.mesh.getElements(2, e)[2][0]).reshape(-1, 3)
+                       for e in gmsh.model.getEntitiesForPhysicalGroup(dim, ptag)]
+                faces[name] = index[np.concatenate(tri).astype(np.int64)]
+        types = {d: set(gmsh.model.mesh.getElements(d)[0].tolist()) for d in range(4)}
+        etypes, _, nodes = gmsh.model.mesh.getElements(3)
+        tet = index[np.concatenate([n.reshape(-1, 4) for n in nodes]).astype(np.int64)]
+        gmsh.plugin.setNumber("AnalyseMeshQuality", "ICNMeasure", 1)
+        gmsh.plugin.setNumber("AnalyseMeshQuality", "CreateView", 1)
+        gmsh.plugin.setNumber("AnalyseMeshQuality", "DimensionOfElements", 3)
+        gmsh.plugin.run("AnalyseMeshQuality")
+        view = gmsh.view.getTags()[-1]
+        data = gmsh.view.getModelData(view, 0)[2]
+        min_icn = min(d[0] for d in data)
+    finally:
+        gmsh.finalize()
+    return names, types, tet, xyz.reshape(-1, 3), faces, min_icn
+
+
+def tet_volumes(tet, xyz):
+    p = xyz[tet]
+    return np.linalg.det(p[:, 1:] - p[:, :1]) / 6.0
+
+
+def triangle_areas_3d(tri, xyz):
+    p = xyz[tri]
+    return 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
+
+
+@pytest.fixture(scope="module")
+def mesh_3d(tmp_path_factory):
+    """kind -> (path, the cell estimate made before meshing, the read mesh); made once."""
+    made = {}
+
+    def make(kind):
+        if kind not in made:
+            out = tmp_path_factory.mktemp(kind)
+            path = out / f"{kind}.msh"
+            estimates, real = [], geometry.estimate_cells
+
+            def spy(*args, **kwargs):
+                estimates.append(real(*args, **kwargs))
+                return estimates[-1]
+            geometry.estimate_cells = spy
+            try:
+                geometry.generate(kind, CASES_3D[kind][0], str(path))
+            finally:
+                geometry.estimate_cells = real
+            assert os.listdir(out) == [path.name]  # no temporary file left behind
+            made[kind] = path, estimates, read_mesh_3d(path)
+        return made[kind]
+    return make
+
+
+@pytest.mark.parametrize("kind", sorted(CASES_3D))
+def test_mesh_3d(kind, mesh_3d):
+    params, areas, volume = CASES_3D[kind]
+    path, estimates, (names, types, tet, xyz, faces, min_icn) = mesh_3d(kind)
+    assert path.read_text()[:30].startswith("$MeshFormat\n4.1 0 8\n")
+    assert names == {0: set(), 1: set(), 2: set(areas), 3: {"fluid"}}
+    # 4-node tetrahedra, 3-node boundary triangles, nothing else in the file
+    assert types == {0: set(), 1: set(), 2: {2}, 3: {4}}
+
+    # gmsh orients its tetrahedra positively: none inverted, none flat; the volume is exact up
+    # to the faceting of the cylinder (measured: 1.3e-4 relative for dfg3d, 1e-15 for the cube)
+    vol = tet_volumes(tet, xyz)
+    assert vol.min() > 0
+    assert vol.sum() == pytest.approx(volume, rel=5e-4)
+    assert min_icn > 0.1            # measured: 0.31 (dfg3d), 0.35 (cavity3d)
+
+    # the boundary faces of the tetrahedra are exactly the named triangles, each in one group
+    named = np.sort(np.concatenate(list(faces.values())), axis=1)
+    assert len(np.unique(named, axis=0)) == len(named)
+    tet_faces = np.sort(tet[:, [[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]]].reshape(-1, 3), axis=1)
+    unique, count = np.unique(tet_faces, axis=0, return_counts=True)
+    assert count.max() == 2
+    assert set(map(tuple, unique[count == 1].tolist())) == set(map(tuple, named.tolist()))
+
+    # named surface areas: exact for the planes, the cylinder's within its faceting (-0.4%)
+    for name, area in areas.items():
+        tol = 1e-2 if name == "cylinder" else 1e-4
+        assert triangle_areas_3d(faces[name], xyz).sum() == pytest.approx(area, rel=tol), name
+
+    # the estimate before meshing (extrapolated from a coarser mesh: measured -4.7% for dfg3d,
+    # -7.4% for cavity3d) is within 10% of the real count
+    (estimate, done), = estimates
+    assert not done
+    assert estimate == pytest.approx(len(tet), rel=0.1)
+
+
+def test_dfg3d_cylinder(mesh_3d):
+    _, _, (_, _, tet, xyz, faces, _) = mesh_3d("dfg3d")
+    assert xyz.min(axis=0) == pytest.approx([0, 0, 0], abs=1e-12)
+    assert xyz.max(axis=0) == pytest.approx([2.5, 0.41, 0.41], abs=1e-12)
+    cyl = xyz[np.unique(faces["cylinder"])]
+    r = np.hypot(cyl[:, 0] - 0.5, cyl[:, 1] - 0.2)
+    assert r == pytest.approx(np.full(len(r), 0.05), abs=1e-9)     # nodes on the cylinder
+    assert cyl[:, 2].min() == pytest.approx(0.0) and cyl[:, 2].max() == pytest.approx(0.41)
+    # no fluid node inside the cylinder; inlet and outlet are the planes x = 0, x = 2.5
+    assert np.hypot(xyz[:, 0] - 0.5, xyz[:, 1] - 0.2).min() > 0.05 - 1e-9
+    assert np.all(xyz[faces["inlet"], 0] == 0.0) and np.allclose(xyz[faces["outlet"], 0], 2.5)
+    walls = xyz[faces["walls"]]                 # (n, 3, 3): every wall triangle in one wall plane
+    on = [np.isclose(walls[:, :, a], v).all(axis=1) for a in (1, 2) for v in (0.0, 0.41)]
+    assert np.all(np.sum(on, axis=0) == 1)
+    # refined at the cylinder and in the wake; h = the edge of the regular tetrahedron of the
+    # same volume, measured: 0.020 at the cylinder (cylinder_size 0.018), 0.028 in the wake
+    # (wake_size 0.0225), 0.053 downstream (size 0.045)
+    h = np.cbrt(6 * np.sqrt(2) * tet_volumes(tet, xyz))
+    c = xyz[tet].mean(axis=1)
+    near = np.hypot(c[:, 0] - 0.5, c[:, 1] - 0.2) < 0.06
+    wake = (c[:, 0] > 0.7) & (c[:, 0] < 1.2) & (np.abs(c[:, 1] - 0.2) < 0.08)
+    far = c[:, 0] > 2.0
+    assert h[near].mean() == pytest.approx(0.045 / 2.5, rel=0.25)
+    assert h[far].mean() == pytest.approx(0.045, rel=0.25)
+    assert h[near].mean() < 0.8 * h[wake].mean() and h[wake].mean() < 0.6 * h[far].mean()
+
+
+def test_cavity3d_lid_and_wall_refinement(tmp_path):
+    path = tmp_path / "c.msh"
+    geometry.generate("cavity3d", {"size": 0.1, "wall_size": 0.05}, str(path))
+    names, types, tet, xyz, faces, _ = read_mesh_3d(path)
+    assert np.allclose(xyz[faces["lid"], 1], 1.0)
+    assert not np.any(np.isclose(xyz[faces["walls"], 1], 1.0).all(axis=1))  # no wall face on y=1
+    assert triangle_areas_3d(faces["lid"], xyz).sum() == pytest.approx(1.0, rel=1e-12)
+    # wall_size 0.05 at the faces, 0.1 from distance 0.2 inward
+    h = np.cbrt(6 * np.sqrt(2) * tet_volumes(tet, xyz))
+    c = xyz[tet].mean(axis=1)
+    wall_distance = np.minimum(c, 1 - c).min(axis=1)
+    assert h[wall_distance < 0.03].mean() < 0.7 * h[wall_distance > 0.25].mean()
+
+
+@pytest.mark.parametrize("kind, params", [("dfg3d", {"size": 0.1}), ("cavity3d", {"size": 0.2})])
+def test_deterministic_3d(kind, params, tmp_path):
+    first, second = tmp_path / "a.msh", tmp_path / "b.msh"
+    geometry.generate(kind, params, str(first))
+    geometry.generate(kind, params, str(second))
+    assert first.read_bytes() == second.read_bytes()
+
+
+@pytest.mark.timeout(120)     # a hang guard: meshing 5e7 tetrahedra would take about an hour
+@pytest.mark.parametrize("kind, params, about", [("dfg3d", {"size": 0.005}, r"4\.\d+e\+07"),
+                                                 ("cavity3d", {"size": 0.005}, r"[34](\.\d+)?e\+07")])
+def test_too_large_3d_is_refused_before_meshing(kind, params, about, tmp_path):
+    # (about 2-4 s: the estimate from a mesh of 8,000-64,000 tetrahedra)
+    with pytest.raises(geometry.TooLarge,
+                       match=rf"mesh.generator = '{kind}'.*would have about {about} tetrahedra, "
+                             r"more than mesh.max_cells = 1000000"):
+        geometry.generate(kind, params, str(tmp_path / "x.msh"), max_cells=1_000_000)
+    assert not os.listdir(tmp_path)
+
+
+@pytest.mark.parametrize("kind, keys", [("dfg3d", ("size", "cylinder_size", "wake_size")),
+                                        ("cavity3d", ("size", "wall_size"))])
+def test_unknown_param_3d(kind, keys, tmp_path):
+    with pytest.raises(ValueError, match="bogus") as err:
+        geometry.generate(kind, {"bogus": 1.0}, str(tmp_path / "x.msh"))
+    for key in keys:
+        assert key in str(err.value)
+    with pytest.raises(ValueError, match="'size' must be > 0"):
+        geometry.generate(kind, {"size": 0.0}, str(tmp_path / "x.msh"))
+    assert not os.listdir(tmp_path)
