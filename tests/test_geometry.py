@@ -395,3 +395,30 @@ def test_unknown_param_3d(kind, keys, tmp_path):
     with pytest.raises(ValueError, match="'size' must be > 0"):
         geometry.generate(kind, {"size": 0.0}, str(tmp_path / "x.msh"))
     assert not os.listdir(tmp_path)
+
+
+@pytest.mark.timeout(120)     # a hang guard: meshing 1e9 tetrahedra would take days
+@pytest.mark.parametrize("size", [0.1, 0.002])
+def test_generate_mesh_takes_the_model_dimension(tmp_path, size):
+    """generate_mesh(dim=None) meshes a 3D model (a .geo box) in 3D, and refuses it by its
+    tetrahedra; generate_2d (mesh.read_gmsh's name for it) stays 2D."""
+    path = tmp_path / "box.geo"
+    path.write_text('SetFactory("OpenCASCADE");\nBox(1) = {0, 0, 0, 1, 1, 1};\n'
+                    f"Mesh.MeshSizeMin = {size}; Mesh.MeshSizeMax = {size};\n")
+    gmsh.initialize(readConfigFiles=False)
+    gmsh.option.setNumber("General.Terminal", 0)
+    try:
+        gmsh.open(str(path))
+        if size == 0.1:
+            geometry.generate_mesh(10_000_000, "box.geo")
+            n = len(gmsh.model.mesh.getElements(3)[1][0])
+            assert 4000 < n < 8000          # about 6 / 0.1^3
+            gmsh.model.mesh.clear()
+            geometry.generate_2d(10_000_000, "box.geo")
+            assert len(gmsh.model.mesh.getElements(3)[0]) == 0
+            assert len(gmsh.model.mesh.getElements(2)[0]) > 0
+        else:                               # about 6 / 0.002^3 = 7.5e8
+            with pytest.raises(geometry.TooLarge, match=r"about [5-9]\.\d+e\+08 tetrahedra"):
+                geometry.generate_mesh(10_000_000, "box.geo")
+    finally:
+        gmsh.finalize()
