@@ -124,7 +124,10 @@ def _distance_threshold(entities, size_min, size_max, dist_min, dist_max, dim=1)
     f = gmsh.model.mesh.field
     dist = f.add("Distance")
     f.setNumbers(dist, {1: "CurvesList", 2: "SurfacesList"}[dim], entities)
-    f.setNumber(dist, "NumPointsPerCurve", 200)  # called "Sampling" in gmsh >= 4.9
+    # called "Sampling" in gmsh >= 4.9; a surface is sampled on a grid of about n x n points,
+    # again at every mesh.generate (and the estimate makes ~17): 200 would cost dfg3d 0.2 s a
+    # mesh, where 50 (a few mm on its cylinder) costs 0.03 s
+    f.setNumber(dist, "NumPointsPerCurve", 200 if dim == 1 else 50)
     thr = f.add("Threshold")
     f.setNumber(thr, "InField", dist)
     f.setNumber(thr, "SizeMin", size_min)

@@ -302,7 +302,7 @@ def test_mesh_3d(kind, mesh_3d):
     vol = tet_volumes(tet, xyz)
     assert vol.min() > 0
     assert vol.sum() == pytest.approx(volume, rel=5e-4)
-    assert min_icn > 0.1            # measured: 0.31 (dfg3d), 0.35 (cavity3d)
+    assert min_icn > 0.1            # measured: 0.39 (dfg3d), 0.39 (cavity3d)
 
     # the boundary faces of the tetrahedra are exactly the named triangles, each in one group
     named = np.sort(np.concatenate(list(faces.values())), axis=1)
@@ -317,8 +317,8 @@ def test_mesh_3d(kind, mesh_3d):
         tol = 1e-2 if name == "cylinder" else 1e-4
         assert triangle_areas_3d(faces[name], xyz).sum() == pytest.approx(area, rel=tol), name
 
-    # the estimate before meshing (extrapolated from a coarser mesh: measured -4.7% for dfg3d,
-    # -7.4% for cavity3d) is within 10% of the real count
+    # the estimate before meshing (extrapolated from a coarser mesh: measured -5.1% for dfg3d,
+    # -7.9% for cavity3d) is within 10% of the real count
     (estimate, done), = estimates
     assert not done
     assert estimate == pytest.approx(len(tet), rel=0.1)
@@ -358,14 +358,15 @@ def test_cavity3d_lid_and_wall_refinement(tmp_path):
     assert np.allclose(xyz[faces["lid"], 1], 1.0)
     assert not np.any(np.isclose(xyz[faces["walls"], 1], 1.0).all(axis=1))  # no wall face on y=1
     assert triangle_areas_3d(faces["lid"], xyz).sum() == pytest.approx(1.0, rel=1e-12)
-    # wall_size 0.05 at the faces, 0.1 from distance 0.2 inward
+    # wall_size 0.05 at the faces, 0.1 from distance 0.2 inward (h measured: 0.058 within 0.03
+    # of the faces, 0.124 beyond 0.25)
     h = np.cbrt(6 * np.sqrt(2) * tet_volumes(tet, xyz))
     c = xyz[tet].mean(axis=1)
     wall_distance = np.minimum(c, 1 - c).min(axis=1)
-    assert h[wall_distance < 0.03].mean() < 0.7 * h[wall_distance > 0.25].mean()
+    assert h[wall_distance < 0.03].mean() < 0.6 * h[wall_distance > 0.25].mean()
 
 
-@pytest.mark.parametrize("kind, params", [("dfg3d", {"size": 0.1}), ("cavity3d", {"size": 0.2})])
+@pytest.mark.parametrize("kind, params", [("dfg3d", {"size": 0.12}), ("cavity3d", {"size": 0.2})])
 def test_deterministic_3d(kind, params, tmp_path):
     first, second = tmp_path / "a.msh", tmp_path / "b.msh"
     geometry.generate(kind, params, str(first))
@@ -375,7 +376,7 @@ def test_deterministic_3d(kind, params, tmp_path):
 
 @pytest.mark.timeout(120)     # a hang guard: meshing 5e7 tetrahedra would take about an hour
 @pytest.mark.parametrize("kind, params, about", [("dfg3d", {"size": 0.005}, r"4\.\d+e\+07"),
-                                                 ("cavity3d", {"size": 0.005}, r"[34](\.\d+)?e\+07")])
+                                                 ("cavity3d", {"size": 0.005}, r"[23](\.\d+)?e\+07")])
 def test_too_large_3d_is_refused_before_meshing(kind, params, about, tmp_path):
     # (about 2-4 s: the estimate from a mesh of 8,000-64,000 tetrahedra)
     with pytest.raises(geometry.TooLarge,
