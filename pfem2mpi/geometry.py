@@ -192,7 +192,7 @@ def _cells(dim):
     return sum(len(t) for t in gmsh.model.mesh.getElements(dim)[1])
 
 
-TARGET = {2: 2000, 3: 8000}    # cells of the coarse mesh an estimate scales up
+TARGET = {2: 2000, 3: 12000}   # cells of the coarse mesh an estimate scales up
 
 
 def estimate_cells(size_factor=1.0, target=None, dim=2):
@@ -202,10 +202,15 @@ def estimate_cells(size_factor=1.0, target=None, dim=2):
     as F^dim: in 2D within 3% of the real count on every generator here, in 0.02-0.3 s.  In 3D
     the count of a coarse mesh grows by 6-7.6, not 8, when the sizes are halved (the layer of
     cells along the boundary), and F^3 alone overestimates by up to 30%: the count is taken as
-    a F^-3 + b F^-2, fitted to the last two meshes (within -8%..+1% of the real count on the
-    3D generators, checked from 9k to 360k tetrahedra; 1-7 s).  A mesh whose count does not
-    follow the factor (transfinite or extruded entities) counts as it is.  Returns (estimate,
-    whether the real mesh is in place: already meshed, or F reached 1)."""
+    a F^-3 + b F^-2, fitted to the last two meshes (the coarser has 1,500 or more tetrahedra
+    with the target 12,000: with fewer the fit is noisy, -12%): within -3.2%..+1.6% of the real
+    count on the 3D generators from 90k to 1.6M tetrahedra (from a mesh of 12k-100k with sizes
+    2 or 4 times the real ones, in 1-6 s); from 8 times or more (above ~5M tetrahedra) it may
+    be some 15% low (cavity3d at size 0.005: 3.0e7, where F^3 from the real 168k at size 0.03
+    gives 3.6e7; not meshed).
+    A mesh whose count does not follow the factor (transfinite or extruded entities) counts as
+    it is.  Returns (estimate, whether the real mesh is in place: already meshed, or F reached
+    1)."""
     model = gmsh.model
     if target is None:
         target = TARGET[dim]
@@ -272,7 +277,7 @@ def generate_2d(max_cells, what, size_factor=1.0):
 
 
 # cells announced before meshing: about 5 s of gmsh on one core
-LARGE = {2: 200_000, 3: 70_000}
+LARGE = {2: 200_000, 3: 150_000}
 
 
 # --------------------------------------------------------------------------
@@ -444,7 +449,9 @@ def dfg3d(params, path, max_cells=None):
     wake_size (box x in [0.4,1.3], y in [0.1,0.3], all z; size/2).
     The size is cylinder_size up to distance 0.05 from the cylinder, growing to size at
     distance 0.2; wake_size grows to size within 0.1 of the box.
-    Defaults give 47,745 tetrahedra (about 4 s of gmsh); the count goes as size^-3.
+    Defaults give 9,472 nodes / 47,897 tetrahedra (3 s of gmsh on one core); the count goes as
+    size^-3 (all sizes scaled together): size 0.07: 18,220 tetrahedra (1 s); 0.04: 90,835
+    (5 s); 0.025: 362,957 (25 s); 0.02: 701,594 (1 min); 0.015: 1,644,563 (3 min, 1 GB).
     """
     p = _params("dfg3d", params, size=0.05, cylinder_size=None, wake_size=None)
     size = p["size"]
@@ -473,6 +480,7 @@ def cavity3d(params, path, max_cells=None):
     Names (surfaces): "lid" (y=1), "walls" (x=0, x=1, y=0, z=0, z=1); the volume is "fluid".
     Params: size (0.05), wall_size (size at all six faces, default size;
     grows linearly to `size` at distance 0.2 from the faces).
+    Defaults give 7,430 nodes / 37,141 tetrahedra (2 s of gmsh); size 0.03: 168,330 (11 s).
     """
     p = _params("cavity3d", params, size=0.05, wall_size=None)
     size = p["size"]

@@ -206,14 +206,14 @@ def test_cylinder_box_extents(tmp_path):
 # --------------------------------------------------------------------------------- 3D kinds
 
 DFG3D_VOLUME = 2.5 * 0.41 * 0.41 - math.pi * 0.05**2 * 0.41
-# kind: (params, {boundary name: exact area}, exact volume); each mesh takes about 2-7 s and is
-# big enough (65k, 72k tetrahedra) that the estimate before it is an extrapolation, not the mesh
+# kind: (params, {boundary name: exact area}, exact volume); each mesh takes about 3-5 s and is
+# big enough (91k, 108k tetrahedra) that the estimate before it is an extrapolation, not the mesh
 CASES_3D = {
-    "dfg3d": ({"size": 0.045},
+    "dfg3d": ({"size": 0.04},
               {"inlet": 0.41**2, "outlet": 0.41**2,
                "walls": 4 * 2.5 * 0.41 - 2 * math.pi * 0.05**2,
                "cylinder": math.pi * 0.1 * 0.41}, DFG3D_VOLUME),
-    "cavity3d": ({"size": 0.04}, {"lid": 1.0, "walls": 5.0}, 1.0),
+    "cavity3d": ({"size": 0.035}, {"lid": 1.0, "walls": 5.0}, 1.0),
 }
 
 
@@ -298,11 +298,11 @@ def test_mesh_3d(kind, mesh_3d):
     assert types == {0: set(), 1: set(), 2: {2}, 3: {4}}
 
     # gmsh orients its tetrahedra positively: none inverted, none flat; the volume is exact up
-    # to the faceting of the cylinder (measured: 1.3e-4 relative for dfg3d, 1e-15 for the cube)
+    # to the faceting of the cylinder (measured: 1.0e-4 relative for dfg3d, 1e-16 for the cube)
     vol = tet_volumes(tet, xyz)
     assert vol.min() > 0
     assert vol.sum() == pytest.approx(volume, rel=5e-4)
-    assert min_icn > 0.1            # measured: 0.39 (dfg3d), 0.39 (cavity3d)
+    assert min_icn > 0.1            # measured: 0.389 (dfg3d), 0.385 (cavity3d)
 
     # the boundary faces of the tetrahedra are exactly the named triangles, each in one group
     named = np.sort(np.concatenate(list(faces.values())), axis=1)
@@ -312,13 +312,13 @@ def test_mesh_3d(kind, mesh_3d):
     assert count.max() == 2
     assert set(map(tuple, unique[count == 1].tolist())) == set(map(tuple, named.tolist()))
 
-    # named surface areas: exact for the planes, the cylinder's within its faceting (-0.4%)
+    # named surface areas: exact for the planes, the cylinder's within its faceting (-0.3%)
     for name, area in areas.items():
         tol = 1e-2 if name == "cylinder" else 1e-4
         assert triangle_areas_3d(faces[name], xyz).sum() == pytest.approx(area, rel=tol), name
 
-    # the estimate before meshing (extrapolated from a coarser mesh: measured -5.1% for dfg3d,
-    # -7.9% for cavity3d) is within 10% of the real count
+    # the estimate before meshing (extrapolated from a coarser mesh: measured +1.6% for dfg3d,
+    # +0.8% for cavity3d) is within 10% of the real count
     (estimate, done), = estimates
     assert not done
     assert estimate == pytest.approx(len(tet), rel=0.1)
@@ -339,15 +339,15 @@ def test_dfg3d_cylinder(mesh_3d):
     on = [np.isclose(walls[:, :, a], v).all(axis=1) for a in (1, 2) for v in (0.0, 0.41)]
     assert np.all(np.sum(on, axis=0) == 1)
     # refined at the cylinder and in the wake; h = the edge of the regular tetrahedron of the
-    # same volume, measured: 0.020 at the cylinder (cylinder_size 0.018), 0.028 in the wake
-    # (wake_size 0.0225), 0.053 downstream (size 0.045)
+    # same volume, measured: 0.018 at the cylinder (cylinder_size 0.016), 0.025 in the wake
+    # (wake_size 0.02), 0.048 downstream (size 0.04)
     h = np.cbrt(6 * np.sqrt(2) * tet_volumes(tet, xyz))
     c = xyz[tet].mean(axis=1)
     near = np.hypot(c[:, 0] - 0.5, c[:, 1] - 0.2) < 0.06
     wake = (c[:, 0] > 0.7) & (c[:, 0] < 1.2) & (np.abs(c[:, 1] - 0.2) < 0.08)
     far = c[:, 0] > 2.0
-    assert h[near].mean() == pytest.approx(0.045 / 2.5, rel=0.25)
-    assert h[far].mean() == pytest.approx(0.045, rel=0.25)
+    assert h[near].mean() == pytest.approx(0.04 / 2.5, rel=0.25)
+    assert h[far].mean() == pytest.approx(0.04, rel=0.25)
     assert h[near].mean() < 0.8 * h[wake].mean() and h[wake].mean() < 0.6 * h[far].mean()
 
 
