@@ -113,9 +113,9 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
         except Exception as e:
             raise RunError(f"mesh file {path!r} cannot be read by gmsh: {e}") from None
         if path.endswith(".geo"):
-            from .geometry import TooLarge, generate_2d
+            from .geometry import TooLarge, generate_mesh
             try:
-                generate_2d(max_cells, f"mesh.file = {path!r}", size_factor)
+                generate_mesh(max_cells, f"mesh.file = {path!r}", size_factor)
             except TooLarge as e:
                 raise RunError(str(e)) from None
         tags, coords, _ = gmsh.model.mesh.getNodes()
