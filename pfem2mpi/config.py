@@ -50,8 +50,10 @@ SCHEMA = {
         "theta_viscous": (float, 1.0),    # implicit viscous increment [M + theta dt K] (paper: 1/2, see solver.py)
         "theta_pressure": (float, 1.0),   # pressure increment [theta dt L + S] (paper: 1/2, see solver.py)
         "streamline_extrapolation": (float, 0.5),  # particles follow V^n + e (V^n - V^{n-1}); 0: paper
-        "pressure_gradient": (str, "trapezoidal"),  # where grad p^n acts: "trapezoidal" (half at the
-                                                    # departure, half at the arrival) or "path" (paper)
+        "pressure_gradient": (str, "blend"),   # where grad p^n acts: "blend" (per node, "path" at
+                                               # small local CFL, "trapezoidal" at large), "path"
+                                               # (the paper) or "trapezoidal" (half at the
+                                               # departure, half at the arrival); see solver.py
         "blend_cfl": (list, [2.0, 4.0]),             # "blend": path rule up to the first local
                                                     # CFL, trapezoidal from the second
         "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e

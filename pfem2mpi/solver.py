@@ -39,7 +39,7 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   about 1.5 path lengths grow once the path spans several cells.  Measured: saw-tooth shear
   layers on the wall-refined Re 1000 cylinder mesh at dt 0.025 (max CFL 10-14) from t ~ 4, on
   a 47k-node DFG mesh at max CFL 6; fine at max CFL up to about 4-5 (config.PATH_CFL warns).
-- "trapezoidal" (default): half of grad p^n at the departure point (interpolated to each
+- "trapezoidal": half of grad p^n at the departure point (interpolated to each
   particle before it moves) and half at the arrival (added at the nodes before IV, handed to
   the particles with the correction VII): F = (1 + exp(-ik D)) / 2, |1 - F| <= 1 for all k
   (neutral only at k D = pi); off-centring e (weights 1/2 - e, 1/2 + e) gives |1 - F| <= 1 - 2 e
@@ -48,10 +48,11 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   lumped C M_L^-1 G acts on all of p instead of on dp).  Measured on DFG 2D-2 at dt 0.005
   (max CFL 3.4): c_D max 3.283, c_L max 1.094, St 0.301 (path: 3.243, 1.060, 0.302); stable on
   the Re 1000 mesh at dt 0.025.
-- "blend": per node, the path rule with weight alpha = 1 up to a local CFL of blend_cfl[0]
+- "blend" (default): per node, the path rule with weight alpha = 1 up to a local CFL of blend_cfl[0]
   and 0 from blend_cfl[1] on (linear between), the trapezoidal halves with 1 - alpha: measured
   as accurate as "path" on DFG 2D-2 at dt 0.005 (c_L max 1.043 / 1.060) and as stable as
-  "trapezoidal" on the Re 1000 mesh (100 time units at max CFL 13-14); see the README.
+  "trapezoidal" on the Re 1000 mesh (100 time units at max CFL 13-14); see the README.  At
+  dt 0.01 on DFG 2D-2 (max CFL 6.7) it gives c_L max +0.3% but St -3.1% (path: +13%, +0.6%).
 The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
 MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """

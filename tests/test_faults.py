@@ -187,7 +187,7 @@ def test_check_command_warns_of_the_path_scheme_at_large_cfl(tmp_path):
     assert "warning: solver.pressure_gradient = 'path' grows grid-scale waves" in r.stdout
     cfl = float(__import__("re").search(r"([\d.]+) in the smallest cell", r.stdout).group(1))
     assert cfl * 1.5 > 5.0
-    r = mpirun(1, args, timeout=3 * BOUND)                    # the default: trapezoidal
+    r = mpirun(1, args, timeout=3 * BOUND)                    # the default: blend
     assert r.returncode == 0 and "warning: solver.pressure_gradient" not in r.stdout
 
 

@@ -15,11 +15,12 @@ from conftest import ROOT, mpirun
 
 COARSE = ["--set", "mesh.params.size=0.04", "--set", "mesh.params.cylinder_size=0.01",
           "--set", "mesh.params.wake_size=0.02", "--steps", "20", "--quiet"]
-# dt 0.01: max CFL about 2 at 2D-2; "trapezoidal" (the default scheme; the case files pin "path")
-# at dt 0.02, max CFL about 4
+# dt 0.01: max CFL about 2 at 2D-2 (the default "blend" scheme); "trapezoidal" and "blend" at
+# dt 0.02, max CFL about 4; "path" at dt 0.01
 CASES = {"dfg_2d1": [], "dfg_2d2": ["--set", "time.dt=0.01"],
          "dfg_2d2 trapezoidal": ["--set", "time.dt=0.02", "--set", "solver.pressure_gradient='trapezoidal'"],
-         "dfg_2d2 blend": ["--set", "time.dt=0.02", "--set", "solver.pressure_gradient='blend'"],
+         "dfg_2d2 blend": ["--set", "time.dt=0.02"],
+         "dfg_2d2 path": ["--set", "time.dt=0.01", "--set", "solver.pressure_gradient='path'"],
          "dfg_2d2 viscous on the mesh": ["--set", "time.dt=0.01", "--set", "solver.viscous='mesh'"]}
 
 

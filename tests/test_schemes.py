@@ -1,4 +1,4 @@
-"""The two placements of grad p^n (solver.pressure_gradient, see solver.py) on a flow whose
+"""The placements of grad p^n (solver.pressure_gradient, see solver.py) on a flow whose
 answer is known: plane Poiseuille flow started from its exact profile, run at max CFL about 6.
 
 Both must hold the parabolic profile and the exact pressure gradient: the trapezoidal split (half
@@ -51,7 +51,7 @@ progress_every = 1000
 """
 
 
-@pytest.mark.parametrize("scheme", ["trapezoidal", "path"])
+@pytest.mark.parametrize("scheme", ["trapezoidal", "path", "blend"])
 def test_poiseuille_held_at_large_cfl(tmp_path, scheme):
     (tmp_path / "channel.geo").write_text(GEO)
     (tmp_path / "case.toml").write_text(CASE.replace("{scheme}", scheme))
