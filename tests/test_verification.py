@@ -1,9 +1,10 @@
 """Exact Navier-Stokes solutions (jobs/verify.py) with the exact velocity on the whole boundary,
 which the fluid both enters and leaves: the errors and orders reached.
 
-Measured (2 ranks, dt = 2 h / U_max, max CFL 2.4-2.6), relative L2 velocity error:
-Kovasznay h = 0.1: 2.36e-2, h = 0.05: 7.04e-3 (order 1.74), h = 0.025: 2.27e-3 (1.63); the rms
-error within four cells of the boundary 2.4-2.7 times the rest.  Before velocity-boundary nodes
+Measured (2 ranks, dt = 2 h / U_max, max CFL 2.4-2.6, the default "blend" scheme), relative L2
+velocity error: Kovasznay h = 0.1: 1.56e-2, h = 0.05: 4.25e-3 (order 1.88), h = 0.025: 1.60e-3
+(1.41); the rms error within four cells of the boundary 2.7-2.95 times the rest (with
+"trapezoidal": 2.36e-2, 7.04e-3, 2.27e-3; ratio 2.4-2.7).  Before velocity-boundary nodes
 took their known increment (solver.py, stage III): 2.73e-2, 3.18e-2, 2.46e-3, with single nodes
 next to the boundary off by 0.77.
 """
@@ -29,16 +30,16 @@ def kovasznay(tmp_path_factory):
 def test_kovasznay_errors_and_order(kovasznay):
     a, b = kovasznay[0.1], kovasznay[0.05]
     assert 2.0 < b["cfl_max"] < 3.0
-    assert a["l2"] < 0.026 and b["l2"] < 0.0078            # measured 0.0236, 0.00704
+    assert a["l2"] < 0.017 and b["l2"] < 0.0047            # measured 0.0156, 0.00425
     order = verify.math.log(a["l2"] / b["l2"]) / verify.math.log(2.0)
-    assert order > 1.6                                       # measured 1.74
-    assert b["max"] < 0.065                                  # measured 0.054 (was 0.77)
+    assert order > 1.8                                       # measured 1.88
+    assert b["max"] < 0.055                                  # measured 0.049 (was 0.77)
 
 
 @pytest.mark.mpi
 def test_kovasznay_error_next_to_the_boundary_is_of_the_interior_order(kovasznay):
     b = kovasznay[0.05]
-    assert b["rms_boundary"] < 3.0 * b["rms_interior"]       # measured 2.4 (was 6.1)
+    assert b["rms_boundary"] < 3.0 * b["rms_interior"]       # measured 2.95 (was 6.1)
 
 
 @pytest.mark.mpi
@@ -46,5 +47,5 @@ def test_taylor_green_vortex_carried_through_the_boundary(tmp_path):
     r = verify.run_one("taylor_green", 0.05, 2.0, 2, str(tmp_path), [],
                        {"PFEM2MPI_CACHE": str(tmp_path / "cache")})
     assert 2.0 < r["cfl_max"] < 2.6
-    assert r["l2"] < 0.035                                   # measured 0.0319
-    assert r["rms_boundary"] < 3.0 * r["rms_interior"]       # measured 0.72
+    assert r["l2"] < 0.035                                   # measured 0.0332
+    assert r["rms_boundary"] < 3.0 * r["rms_interior"]       # measured 0.68

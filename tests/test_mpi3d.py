@@ -1,0 +1,113 @@
+"""3D through the same solver: DFG 3D-1Z on a coarse tetrahedral mesh, 10 steps.
+
+- 1, 2 and 3 ranks (3 oversubscribed) give the same forces (fx, fy, fz), pressure probes and
+  fields to round-off (1e-10 relative; measured ~1e-14), and the same particle balance;
+- a restart 2 -> 1 and 1 -> 2 continues the uninterrupted run (same particles bitwise, forces
+  to 1e-10);
+- at a large step (max CFL about 15) on 3 ranks particles cross more than one rank in a step
+  and all arrive (the balance is exact, migration takes more than two rounds);
+- the XDMF output is a Tetrahedron mesh that meshio reads back.
+"""
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from pfem2mpi.io import read_fields, read_forces
+
+from conftest import ROOT, mpirun
+
+CASE = os.path.join(ROOT, "cases", "dfg_3d1z.toml")
+COARSE = ["--set", "mesh.params={size = 0.1, cylinder_size = 0.04, wake_size = 0.06}",
+          "--set", "time.dt=0.05", "--quiet"]
+N = 5
+
+
+def run(n, out, *args):
+    r = mpirun(n, [CASE, "--out", str(out)] + COARSE + list(args), timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return out
+
+
+def ckpt(out, step):
+    return os.path.join(out, "checkpoints", f"ckpt_{step:08d}.h5")
+
+
+def load(d):
+    f = read_forces(os.path.join(d, "forces_cylinder.csv"))
+    p = np.loadtxt(os.path.join(d, "pressure.csv"), delimiter=",", skiprows=1)
+    return ({k: np.array(v) for k, v in f.items()}, p, read_fields(d),
+            json.loads(open(os.path.join(d, "summary.json")).read()))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("mpi3d")
+    os.environ.setdefault("PFEM2MPI_CACHE", str(base / "cache"))
+    out = {n: run(n, base / f"n{n}", "--steps", str(2 * N), "--set", f"checkpoint.every={N}",
+                  "--set", "checkpoint.keep=5", "--set", "output.every=5") for n in (1, 2, 3)}
+    return base, out
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [2, 3])
+def test_3d_forces_probes_and_fields_agree_across_rank_counts(runs, n):
+    _, out = runs
+    fa, pa, Fa, sa = load(out[1])
+    fb, pb, Fb, sb = load(out[n])
+    assert len(fa["fx"]) == 2 * N and sa["cells"] > 3000 and Fa["points"].shape[1] == 3
+    for k in ("fx", "fy", "fz", "cd", "cl", "cz"):
+        assert np.abs(fa[k] - fb[k]).max() <= 1e-10 * np.abs(fa[k]).max(), k
+    assert np.abs(fa["fx"]).min() > 0
+    assert np.abs(pa - pb).max() <= 1e-10 * np.abs(pa).max()
+    for k in ("velocity", "pressure"):
+        assert np.abs(Fa[k] - Fb[k]).max() <= 1e-10 * np.abs(Fa[k]).max(), k
+    assert sa["particle_balance"] == sb["particle_balance"]
+    assert sa["particle_balance"]["seeded"] - sa["particle_balance"]["outflow"] \
+        - sa["particle_balance"]["deleted"] == sa["particle_balance"]["alive"]
+    assert sb["migration"]["sent"] > 0
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("src,dst", [(2, 1), (1, 2)])
+def test_3d_restart_across_rank_counts(runs, src, dst):
+    base, out = runs
+    d0 = run(dst, base / f"load{src}to{dst}", "--restart", ckpt(out[src], N), "--steps", "0")
+    with h5py.File(ckpt(out[src], N)) as a, h5py.File(ckpt(d0, N)) as b:
+        assert a["particles/x"].shape[1] == 3 and a["particles/pid"].shape[0] > 10000
+        for k in ("particles/pid", "particles/x", "particles/v", "nodes/velocity",
+                  "nodes/pressure", "nodes/velocity_prev", "nodes/acceleration_prev"):
+            assert np.array_equal(a[k][...], b[k][...]), k
+    d = run(dst, base / f"cont{src}to{dst}", "--restart", ckpt(out[src], N), "--steps", str(N))
+    fa, pa, _, _ = load(out[src])
+    fb, pb, _, _ = load(d)
+    assert np.array_equal(fb["step"], np.arange(1, 2 * N + 1))
+    for k in ("fx", "fy", "fz"):
+        assert np.abs(fa[k] - fb[k]).max() <= 1e-10 * np.abs(fa[k]).max(), k
+    assert np.abs(pa - pb).max() <= 1e-10 * np.abs(pa).max()
+
+
+@pytest.mark.mpi
+def test_3d_particles_cross_several_ranks_in_one_step(tmp_path):
+    d = run(3, tmp_path / "fast", "--steps", "3", "--set", "time.dt=0.4", "--set", "time.max_cfl=100")
+    s = json.loads((d / "summary.json").read_text())
+    b = s["particle_balance"]
+    assert s["cfl_max"] > 10
+    assert b["seeded"] - b["outflow"] - b["deleted"] == b["alive"]
+    assert s["migration"]["rounds"] > 3 * 2            # more than two rounds in some step
+    assert s["migration"]["sent"] > 0
+
+
+def test_3d_xdmf_reads_with_meshio(runs):
+    import meshio
+    _, out = runs
+    with meshio.xdmf.TimeSeriesReader(os.path.join(out[2], "fields.xdmf")) as r:
+        points, cells = r.read_points_cells()
+        assert points.shape[1] == 3 and cells[0].type == "tetra"
+        t, pd, _ = r.read_data(r.num_steps - 1)
+    F = read_fields(out[2])
+    assert np.array_equal(cells[0].data, F["cells"])
+    assert pd["velocity"].shape == (len(points), 3) and pd["vorticity"].shape == (len(points), 3)
+    assert np.allclose(pd["velocity"], F["velocity"])
