@@ -1,12 +1,18 @@
 """Particles: structure-of-arrays storage, location by neighbour walking, X-IVAS streamline
 integration, seeding and reseeding per sub-element.  Hot loops are numba kernels.
 
-Sub-elements (the paper's section 4.1): each triangle is split into three regions, one around
-each vertex, bounded by the two half edges at that vertex and the centroid.  A point lies in the
-sub-element of vertex k exactly when its barycentric coordinate lambda_k is the largest.
+One code path for triangles (d = 2) and tetrahedra (d = 3): the dimension is that of the arrays
+(x (n, d), cells (nc, d + 1), bary (nc, d + 1, d + 1), nbr (nc, d + 1)); the kernels loop over
+the d + 1 vertices / faces of a cell, with scratch arrays allocated once per kernel call.
+
+Sub-elements (the paper's section 4.1): each simplex is split into d + 1 regions, one around
+each vertex (a triangle: bounded by the two half edges at the vertex and the centroid).  A point
+lies in the sub-element of vertex k exactly when its barycentric coordinate lambda_k is the
+largest (the first such k on a tie).
 
 Particle ids are global and rank-count independent: the particle seeded at step n in
-sub-element s of mesh cell c at pattern point j has id ((n * 3 Nc) + 3 c + s) * 3 + j.
+sub-element s of mesh cell c at pattern point j has id ((n (d + 1) Nc) + (d + 1) c + s) NPAT + j,
+NPAT the number of pattern points per sub-element (3 in 2D, 4 in 3D).
 """
 import numpy as np
 from numba import njit
@@ -17,28 +23,46 @@ ACTIVE, DONE, MIGRATE, UNLOCATED, OUTFLOW = 0, 1, 2, 3, 4
 FOUND, HIT_WALL, HIT_OPEN, HIT_HALO = 0, 1, 2, 3
 MAX_WALK = 500
 
-# barycentric points used for seeding sub-element s: (lambda_s, lambda_s+1, lambda_s+2)
-PATTERN = np.array([[2 / 3, 1 / 6, 1 / 6], [0.45, 0.40, 0.15], [0.45, 0.15, 0.40]])
+# barycentric points used for seeding sub-element s, rotated so that column k is the coordinate
+# of vertex (s + k) mod (d + 1): column 0 (lambda_s) is the largest, so every point lies inside
+# the sub-element of s.
+# 2D: one point on the median through s, two beside it towards either other vertex.
+# 3D: one point on the median through s (lambda_s = 0.55; the sub-element's centroid has 25/48),
+#     three beside it, each leaning towards one other vertex (lambda_s = 0.40 > 0.30 > 0.15).
+PATTERNS = {2: np.array([[2 / 3, 1 / 6, 1 / 6], [0.45, 0.40, 0.15], [0.45, 0.15, 0.40]]),
+            3: np.array([[0.55, 0.15, 0.15, 0.15], [0.40, 0.30, 0.15, 0.15],
+                         [0.40, 0.15, 0.30, 0.15], [0.40, 0.15, 0.15, 0.30]])}
+PATTERN = PATTERNS[2]
 
-FIELDS = {"x": (np.float64, 2), "v": (np.float64, 2), "pid": (np.int64, 0), "cell": (np.int64, 0),
-          "nsub": (np.int64, 0), "dts": (np.float64, 0), "status": (np.int64, 0)}
+VEC = -1   # FIELDS width of the (n, d) fields
+FIELDS = {"x": (np.float64, VEC), "v": (np.float64, VEC), "pid": (np.int64, 0),
+          "cell": (np.int64, 0), "nsub": (np.int64, 0), "dts": (np.float64, 0),
+          "status": (np.int64, 0)}
 
 
 class Particles:
-    """Structure of arrays: x, v (n, 2); pid, cell (local), nsub, dts, status (n,).
+    """Structure of arrays: x, v (n, d); pid, cell (local), nsub, dts, status (n,).
 
+    The dimension d is `dim`, or else the width of the x (or v) given, or else 2.
     The attributes are views of length n into buffers that may be longer, so that removing
     particles (in place, order kept) and appending a few do not allocate and copy the whole set.
     """
 
-    def __init__(self, n=0, **arrays):
+    def __init__(self, n=0, *, dim=None, **arrays):
+        if dim is None:
+            given = [np.shape(arrays[k]) for k in ("x", "v") if k in arrays]
+            dim = given[0][1] if given and len(given[0]) == 2 else 2
+        self.dim = int(dim)
         self._buf = {}
         for k, (dt, w) in FIELDS.items():
-            shape = (n, w) if w else (n,)
             # buffers own their memory (a view of the caller's array would be compacted in place)
             self._buf[k] = (np.array(arrays[k], dtype=dt, order="C", copy=True) if k in arrays
-                            else np.zeros(shape, dtype=dt))
+                            else np.zeros(self._shape(k, n), dtype=dt))
         self._set_views(n)
+
+    def _shape(self, k, n):
+        w = FIELDS[k][1]
+        return (n, self.dim) if w == VEC else ((n, w) if w else (n,))
 
     def _set_views(self, n):
         for k in FIELDS:
@@ -74,10 +98,14 @@ class Particles:
     def extend(self, other):
         self._sync()
         n, m = len(self), len(other)
+        if m == 0:
+            return
+        if other.dim != self.dim:
+            raise ValueError(f"cannot extend {self.dim}D particles with {other.dim}D ones")
         if n + m > len(self._buf["pid"]):
             cap = max(n + m, int(1.25 * (n + m)) + 64)
             for k, (dt, w) in FIELDS.items():
-                new = np.empty((cap, w) if w else (cap,), dtype=dt)
+                new = np.empty(self._shape(k, cap), dtype=dt)
                 new[:n] = self._buf[k][:n]
                 self._buf[k] = new
         for k in FIELDS:
@@ -108,8 +136,259 @@ def _compact(mask, a, n):
 
 
 # ----------------------------------------------------------------------------- numba kernels
+# Helpers on one point: xp (d,) its coordinates, lam (d + 1,) its barycentric coordinates in a
+# cell.  Sums are accumulated in the order of the vertices, starting from the first term.
+
 @njit(cache=True, inline="always")
-def _lam(bary, c, x, y):
+def _lam(bary, c, xp, lam):
+    """lam = barycentric coordinates of the point xp in cell c."""
+    for k in range(lam.shape[0]):
+        s = bary[c, k, 0]
+        for a in range(xp.shape[0]):
+            s += bary[c, k, 1 + a] * xp[a]
+        lam[k] = s
+
+
+@njit(cache=True, inline="always")
+def _interp(f, cells, c, lam, out):
+    """out = P1 interpolation of the nodal field f (n, d) in cell c at coordinates lam."""
+    for a in range(out.shape[0]):
+        s = lam[0] * f[cells[c, 0], a]
+        for k in range(1, lam.shape[0]):
+            s += lam[k] * f[cells[c, k], a]
+        out[a] = s
+
+
+@njit(cache=True, inline="always")
+def _argmax(lam):
+    """The sub-element: the first k of largest lam[k]."""
+    k = 0
+    for j in range(1, lam.shape[0]):
+        if lam[j] > lam[k]:
+            k = j
+    return k
+
+
+@njit(cache=True, inline="always")
+def _walk(c, xp, bary, nbr, edge_kind, lam):
+    """Walk from cell c towards the point xp across the face of most negative barycentric
+    coordinate; lam gets the coordinates of xp in the cell returned.
+
+    Returns (result, cell): FOUND with the containing cell; HIT_WALL / HIT_OPEN and the last cell
+    when the point lies beyond a wall / open boundary face; HIT_HALO and the last local cell
+    when the walk leaves this rank's cells.
+    """
+    nf = lam.shape[0]
+    for _ in range(MAX_WALK):
+        _lam(bary, c, xp, lam)
+        k = 0
+        m = lam[0]
+        for j in range(1, nf):
+            if lam[j] < m:
+                k, m = j, lam[j]
+        if m >= -1e-12:
+            return FOUND, c
+        nb = nbr[c, k]
+        if nb == -1:
+            # a boundary face; next to a re-entrant corner / edge the point may still lie beyond
+            # another negative face that has a neighbour: walk there instead
+            best = 0.0
+            for j in range(nf):
+                lj = lam[j]
+                if j != k and lj < -1e-12 and nbr[c, j] != -1 and lj < best:
+                    best, k = lj, j
+            nb = nbr[c, k]
+        if nb >= 0:
+            c = nb
+        elif nb == -1:
+            return (HIT_OPEN if edge_kind[c, k] == 1 else HIT_WALL), c
+        else:
+            return HIT_HALO, c
+    _lam(bary, c, xp, lam)
+    return HIT_WALL, c
+
+
+@njit(cache=True)
+def _walk_point(c, xp, bary, nbr, edge_kind):
+    lam = np.empty(bary.shape[1])
+    r, c = _walk(c, xp, bary, nbr, edge_kind, lam)
+    return r, c, lam
+
+
+def walk(c, *args):
+    """walk(c, x_0, ..., x_{d-1}, bary, nbr, edge_kind): locate the point x from cell c (see
+    _walk).  Returns (result, cell, lambda_0, ..., lambda_d) (the kernels call _walk)."""
+    *xs, bary, nbr, edge_kind = args
+    r, c, lam = _walk_point(c, np.array(xs, dtype=np.float64), bary, nbr, edge_kind)
+    return (int(r), int(c), *lam)
+
+
+@njit(cache=True, inline="always")
+def _clamp(points, cells, c, lam, xp):
+    """The point of cell c with coordinates lam clipped to >= 1e-6 and renormalised (a point
+    beyond a wall is brought back just inside): lam and xp get its coordinates."""
+    s = 0.0
+    for k in range(lam.shape[0]):
+        lam[k] = max(lam[k], 1e-6)
+        s = lam[k] if k == 0 else s + lam[k]
+    for k in range(lam.shape[0]):
+        lam[k] = lam[k] / s
+    for a in range(xp.shape[0]):
+        t = lam[0] * points[cells[c, 0], a]
+        for k in range(1, lam.shape[0]):
+            t += lam[k] * points[cells[c, k], a]
+        xp[a] = t
+
+
+@njit(cache=True)
+def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts):
+    """Sub-steps per particle from its local Courant number |V| dt / h."""
+    d = x.shape[1]
+    xp = np.empty(d)
+    u = np.empty(d)
+    lam = np.empty(d + 1)
+    for p in range(len(cell)):
+        c = cell[p]
+        for a in range(d):
+            xp[a] = x[p, a]
+        _lam(bary, c, xp, lam)
+        _interp(V, cells, c, lam, u)
+        s = u[0] * u[0]
+        for a in range(1, d):
+            s += u[a] * u[a]
+        cfl = np.sqrt(s) * dt / h[c]
+        n = int(np.ceil(cfl / courant))
+        n = min(max(n, 1), max_sub)
+        nsub[p] = n
+        dts[p] = dt / n
+
+
+@njit(cache=True, fastmath=True)
+def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
+    """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
+    acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
+    step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
+
+    Works on particles with status ACTIVE or UNLOCATED; leaves each DONE (in an owned cell),
+    MIGRATE (in a ghost cell: the owner continues from the same state), UNLOCATED (its new
+    position lies beyond this rank's cells: the owner of `cell` finishes the location) or OUTFLOW.
+    A particle pushed into a wall is held just inside it and takes the local velocity: the
+    discrete V^n is tangent to walls only at the nodes, and momentum carried into a wall would
+    come back through the projection as a spurious force.
+    Returns the number of sub-steps taken and of halo overruns (a midpoint beyond the ghost layer,
+    integrated with an Euler sub-step instead).
+    """
+    d = x.shape[1]
+    px = np.empty(d)        # position, velocity of the particle
+    pv = np.empty(d)
+    u = np.empty(d)         # V, A at the midpoint
+    acc = np.empty(d)
+    mx = np.empty(d)        # midpoint, new position
+    nx = np.empty(d)
+    lam = np.empty(d + 1)   # coordinates of px, mx, nx
+    mlam = np.empty(d + 1)
+    nlam = np.empty(d + 1)
+    taken = 0
+    overruns = 0
+    for p in range(len(cell)):
+        st = status[p]
+        if st != ACTIVE and st != UNLOCATED:
+            continue
+        c = cell[p]
+        for a in range(d):
+            px[a] = x[p, a]
+            pv[a] = v[p, a]
+        if st == UNLOCATED:
+            r, c = _walk(c, px, bary, nbr, edge_kind, lam)
+            if r == HIT_OPEN:
+                status[p] = OUTFLOW
+                continue
+            if r == HIT_HALO:
+                cell[p] = c
+                continue
+            if r == HIT_WALL:
+                _clamp(points, cells, c, lam, px)
+                _interp(V, cells, c, lam, pv)
+            st = ACTIVE
+        else:
+            _lam(bary, c, px, lam)
+        n_left = nsub[p]
+        hs = dts[p]
+        while n_left > 0:
+            # lam are the coordinates of px in c
+            _interp(V, cells, c, lam, u)
+            for a in range(d):
+                mx[a] = px[a] + 0.5 * hs * u[a]
+            r, cm = _walk(c, mx, bary, nbr, edge_kind, mlam)
+            if r == HIT_HALO:
+                if c >= n_own_cells:
+                    st = MIGRATE
+                    break
+                overruns += 1
+                cm = c
+                for k in range(d + 1):
+                    mlam[k] = lam[k]
+            elif r != FOUND:
+                _clamp(points, cells, cm, mlam, mx)
+            _interp(V, cells, cm, mlam, u)
+            _interp(A, cells, cm, mlam, acc)
+            for a in range(d):
+                nx[a] = px[a] + hs * u[a]
+            r, cn = _walk(c, nx, bary, nbr, edge_kind, nlam)
+            if r == HIT_HALO and c >= n_own_cells:
+                st = MIGRATE
+                break
+            for a in range(d):
+                pv[a] += hs * acc[a]
+            n_left -= 1
+            taken += 1
+            if r == HIT_OPEN:
+                st = OUTFLOW
+                for a in range(d):
+                    px[a] = nx[a]
+                break
+            if r == HIT_HALO:
+                st = UNLOCATED
+                for a in range(d):
+                    px[a] = nx[a]
+                c = cn
+                break
+            if r == HIT_WALL:
+                _clamp(points, cells, cn, nlam, nx)
+                _interp(V, cells, cn, nlam, pv)
+            for a in range(d):
+                px[a] = nx[a]
+            c = cn
+            lam, nlam = nlam, lam
+        if st == ACTIVE:
+            st = DONE if c < n_own_cells else MIGRATE
+        status[p] = st
+        cell[p] = c
+        nsub[p] = n_left
+        for a in range(d):
+            x[p, a] = px[a]
+            v[p, a] = pv[a]
+    return taken, overruns
+
+
+def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
+    """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
+
+    Triangles use _advect_tri, the same steps unrolled for three vertices: with fastmath the
+    compiler contracts the unrolled and the looped arithmetic into FMAs differently, so the
+    generic kernel moves 2D particles by a few ulps differently (about as fast, see
+    jobs/bench_streamlines.py); the unrolled one keeps the 2D results of before 3D support.
+    """
+    kernel = _advect_tri if x.shape[1] == 2 else _advect
+    return kernel(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
+                  n_own_cells)
+
+
+# ------------------------------------------------------------- the triangle streamline kernel
+# Only the hot advect kernel is specialised (see advect); everything else is generic.
+
+@njit(cache=True, inline="always")
+def _lam_tri(bary, c, x, y):
     """Barycentric coordinates of (x, y) in cell c."""
     return (bary[c, 0, 0] + bary[c, 0, 1] * x + bary[c, 0, 2] * y,
             bary[c, 1, 0] + bary[c, 1, 1] * x + bary[c, 1, 2] * y,
@@ -117,7 +396,7 @@ def _lam(bary, c, x, y):
 
 
 @njit(cache=True, inline="always")
-def _interp(f, cells, c, l0, l1, l2):
+def _interp_tri(f, cells, c, l0, l1, l2):
     """P1 interpolation of the nodal field f (n, 2) in cell c."""
     i, j, k = cells[c, 0], cells[c, 1], cells[c, 2]
     return (l0 * f[i, 0] + l1 * f[j, 0] + l2 * f[k, 0],
@@ -125,7 +404,7 @@ def _interp(f, cells, c, l0, l1, l2):
 
 
 @njit(cache=True, inline="always")
-def walk(c, x, y, bary, nbr, edge_kind):
+def _walk_tri(c, x, y, bary, nbr, edge_kind):
     """Walk from cell c towards (x, y) across the edge of most negative barycentric coordinate.
 
     Returns (result, cell, l0, l1, l2): FOUND with the containing cell and the coordinates there;
@@ -133,7 +412,7 @@ def walk(c, x, y, bary, nbr, edge_kind):
     edge; HIT_HALO and the last local cell when the walk leaves this rank's cells.
     """
     for _ in range(MAX_WALK):
-        l0, l1, l2 = _lam(bary, c, x, y)
+        l0, l1, l2 = _lam_tri(bary, c, x, y)
         k = 0
         m = l0
         if l1 < m:
@@ -158,12 +437,12 @@ def walk(c, x, y, bary, nbr, edge_kind):
             return (HIT_OPEN if edge_kind[c, k] == 1 else HIT_WALL), c, l0, l1, l2
         else:
             return HIT_HALO, c, l0, l1, l2
-    l0, l1, l2 = _lam(bary, c, x, y)
+    l0, l1, l2 = _lam_tri(bary, c, x, y)
     return HIT_WALL, c, l0, l1, l2
 
 
 @njit(cache=True, inline="always")
-def _clamp(points, cells, c, l0, l1, l2):
+def _clamp_tri(points, cells, c, l0, l1, l2):
     """The point of cell c with coordinates clipped to >= 1e-6 and renormalised (a point beyond
     a wall is brought back just inside); returns (x, y, l0, l1, l2)."""
     l0, l1, l2 = max(l0, 1e-6), max(l1, 1e-6), max(l2, 1e-6)
@@ -174,35 +453,9 @@ def _clamp(points, cells, c, l0, l1, l2):
             l0 * points[i, 1] + l1 * points[j, 1] + l2 * points[k, 1], l0, l1, l2)
 
 
-@njit(cache=True)
-def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts):
-    """Sub-steps per particle from its local Courant number |V| dt / h."""
-    for p in range(len(cell)):
-        c = cell[p]
-        l0, l1, l2 = _lam(bary, c, x[p, 0], x[p, 1])
-        ux, uy = _interp(V, cells, c, l0, l1, l2)
-        cfl = np.sqrt(ux * ux + uy * uy) * dt / h[c]
-        n = int(np.ceil(cfl / courant))
-        n = min(max(n, 1), max_sub)
-        nsub[p] = n
-        dts[p] = dt / n
-
-
 @njit(cache=True, fastmath=True)
-def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
-    """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
-    acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
-    step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
-
-    Works on particles with status ACTIVE or UNLOCATED; leaves each DONE (in an owned cell),
-    MIGRATE (in a ghost cell: the owner continues from the same state), UNLOCATED (its new
-    position lies beyond this rank's cells: the owner of `cell` finishes the location) or OUTFLOW.
-    A particle pushed into a wall is held just inside it and takes the local velocity: the
-    discrete V^n is tangent to walls only at the nodes, and momentum carried into a wall would
-    come back through the projection as a spurious force.
-    Returns the number of sub-steps taken and of halo overruns (a midpoint beyond the ghost layer,
-    integrated with an Euler sub-step instead).
-    """
+def _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
+    """advect (see _advect) unrolled for triangles: (x, y) and (l0, l1, l2) as scalars."""
     taken = 0
     overruns = 0
     for p in range(len(cell)):
@@ -213,7 +466,7 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
         px, py = x[p, 0], x[p, 1]
         vx, vy = v[p, 0], v[p, 1]
         if st == UNLOCATED:
-            r, c, l0, l1, l2 = walk(c, px, py, bary, nbr, edge_kind)
+            r, c, l0, l1, l2 = _walk_tri(c, px, py, bary, nbr, edge_kind)
             if r == HIT_OPEN:
                 status[p] = OUTFLOW
                 continue
@@ -221,19 +474,19 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
                 cell[p] = c
                 continue
             if r == HIT_WALL:
-                px, py, l0, l1, l2 = _clamp(points, cells, c, l0, l1, l2)
-                vx, vy = _interp(V, cells, c, l0, l1, l2)
+                px, py, l0, l1, l2 = _clamp_tri(points, cells, c, l0, l1, l2)
+                vx, vy = _interp_tri(V, cells, c, l0, l1, l2)
             st = ACTIVE
         else:
-            l0, l1, l2 = _lam(bary, c, px, py)
+            l0, l1, l2 = _lam_tri(bary, c, px, py)
         n_left = nsub[p]
         hs = dts[p]
         while n_left > 0:
             # (l0, l1, l2) are the coordinates of (px, py) in c
-            ux, uy = _interp(V, cells, c, l0, l1, l2)
+            ux, uy = _interp_tri(V, cells, c, l0, l1, l2)
             mx = px + 0.5 * hs * ux
             my = py + 0.5 * hs * uy
-            r, cm, m0, m1, m2 = walk(c, mx, my, bary, nbr, edge_kind)
+            r, cm, m0, m1, m2 = _walk_tri(c, mx, my, bary, nbr, edge_kind)
             if r == HIT_HALO:
                 if c >= n_own_cells:
                     st = MIGRATE
@@ -241,12 +494,12 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
                 overruns += 1
                 cm, m0, m1, m2 = c, l0, l1, l2
             elif r != FOUND:
-                mx, my, m0, m1, m2 = _clamp(points, cells, cm, m0, m1, m2)
-            ux, uy = _interp(V, cells, cm, m0, m1, m2)
-            ax, ay = _interp(A, cells, cm, m0, m1, m2)
+                mx, my, m0, m1, m2 = _clamp_tri(points, cells, cm, m0, m1, m2)
+            ux, uy = _interp_tri(V, cells, cm, m0, m1, m2)
+            ax, ay = _interp_tri(A, cells, cm, m0, m1, m2)
             nx = px + hs * ux
             ny = py + hs * uy
-            r, cn, n0, n1, n2 = walk(c, nx, ny, bary, nbr, edge_kind)
+            r, cn, n0, n1, n2 = _walk_tri(c, nx, ny, bary, nbr, edge_kind)
             if r == HIT_HALO and c >= n_own_cells:
                 st = MIGRATE
                 break
@@ -263,8 +516,8 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
                 px, py, c = nx, ny, cn
                 break
             if r == HIT_WALL:
-                nx, ny, n0, n1, n2 = _clamp(points, cells, cn, n0, n1, n2)
-                vx, vy = _interp(V, cells, cn, n0, n1, n2)
+                nx, ny, n0, n1, n2 = _clamp_tri(points, cells, cn, n0, n1, n2)
+                vx, vy = _interp_tri(V, cells, cn, n0, n1, n2)
             px, py, c = nx, ny, cn
             l0, l1, l2 = n0, n1, n2
         if st == ACTIVE:
@@ -281,16 +534,16 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
 
 @njit(cache=True)
 def subelement(x, cell, bary):
-    """Sub-element (0, 1, 2: the vertex with the largest barycentric coordinate) of each particle."""
+    """Sub-element (0 .. d: the vertex with the largest barycentric coordinate) of each particle."""
+    d = x.shape[1]
+    xp = np.empty(d)
+    lam = np.empty(d + 1)
     out = np.empty(len(cell), dtype=np.int64)
     for p in range(len(cell)):
-        l0, l1, l2 = _lam(bary, cell[p], x[p, 0], x[p, 1])
-        k = 0
-        if l1 > l0:
-            k = 1
-        if l2 > max(l0, l1):
-            k = 2
-        out[p] = k
+        for a in range(d):
+            xp[a] = x[p, a]
+        _lam(bary, cell[p], xp, lam)
+        out[p] = _argmax(lam)
     return out
 
 
@@ -298,8 +551,11 @@ def subelement(x, cell, bary):
 def audit(x, cell, bary, n_own_cells, tol):
     """Invariants of the particle set after a step: every particle sits in an owned cell and
     inside it (barycentric coordinates >= -tol), and the count per sub-element.  Returns
-    (index of the first bad particle or -1, counts (n_own_cells, 3))."""
-    counts = np.zeros((n_own_cells, 3), dtype=np.int64)
+    (index of the first bad particle or -1, counts (n_own_cells, d + 1))."""
+    d = x.shape[1]
+    xp = np.empty(d)
+    lam = np.empty(d + 1)
+    counts = np.zeros((n_own_cells, d + 1), dtype=np.int64)
     bad = -1
     for p in range(len(cell)):
         c = cell[p]
@@ -307,56 +563,71 @@ def audit(x, cell, bary, n_own_cells, tol):
             if bad < 0:
                 bad = p
             continue
-        l0, l1, l2 = _lam(bary, c, x[p, 0], x[p, 1])
-        if min(l0, min(l1, l2)) < -tol and bad < 0:
+        for a in range(d):
+            xp[a] = x[p, a]
+        _lam(bary, c, xp, lam)
+        if lam.min() < -tol and bad < 0:
             bad = p
-        k = 0
-        if l1 > l0:
-            k = 1
-        if l2 > max(l0, l1):
-            k = 2
-        counts[c, k] += 1
+        counts[c, _argmax(lam)] += 1
     return bad, counts
 
 
 @njit(cache=True)
 def interpolate(f, x, cell, cells, bary, out):
-    """out[p] = P1 interpolation of the nodal field f (nl, 2) at particle p."""
+    """out[p] = P1 interpolation of the nodal field f (nl, d) at particle p."""
+    d = x.shape[1]
+    xp = np.empty(d)
+    lam = np.empty(d + 1)
+    fp = np.empty(f.shape[1])
     for p in range(len(cell)):
-        l0, l1, l2 = _lam(bary, cell[p], x[p, 0], x[p, 1])
-        out[p, 0], out[p, 1] = _interp(f, cells, cell[p], l0, l1, l2)
+        for a in range(d):
+            xp[a] = x[p, a]
+        _lam(bary, cell[p], xp, lam)
+        _interp(f, cells, cell[p], lam, fp)
+        for a in range(f.shape[1]):
+            out[p, a] = fp[a]
 
 
 # ---------------------------------------------------------------------------- seeding
+def n_pattern(d):
+    """NPAT: pattern points (the most particles seeded) per sub-element."""
+    return len(PATTERNS[d])
+
+
 def seed(mesh, counts_needed, step, first_pattern, V):
-    """New particles: counts_needed (n_own_cells, 3) per owned sub-element, pattern points
+    """New particles: counts_needed (n_own_cells, d + 1) per owned sub-element, pattern points
     first_pattern[c, s], first_pattern + 1, ...; velocity interpolated from the nodal field V."""
+    d = mesh.points.shape[1]
+    pat = PATTERNS[d]
     c, s = np.nonzero(counts_needed)
     n = counts_needed[c, s]
     c, s = np.repeat(c, n), np.repeat(s, n)
     start = np.repeat(np.cumsum(n) - n, n)
     j = first_pattern[c, s] + np.arange(len(c)) - start
-    lam = np.empty((len(c), 3))
-    for k in range(3):  # pattern point of sub-element s, rotated so that it favours vertex s
-        lam[np.arange(len(c)), (s + k) % 3] = PATTERN[j, k]
+    lam = np.empty((len(c), d + 1))
+    for k in range(d + 1):  # pattern point of sub-element s, rotated so that it favours vertex s
+        lam[np.arange(len(c)), (s + k) % (d + 1)] = pat[j, k]
     xy = np.einsum("pk,pkd->pd", lam, mesh.points[mesh.cells[c]])
-    pid = ((np.int64(step) * 3 * mesh.n_cells + 3 * mesh.cell_gid[c] + s) * 3 + j).astype(np.int64)
-    p = Particles(len(c), x=xy, pid=pid, cell=c)
+    pid = ((np.int64(step) * (d + 1) * mesh.n_cells + (d + 1) * mesh.cell_gid[c] + s) * len(pat)
+           + j).astype(np.int64)
+    p = Particles(len(c), dim=d, x=xy, pid=pid, cell=c)
     interpolate(V, p.x, p.cell, mesh.cells, mesh.bary, p.v)
     p.status[:] = DONE
     return p
 
 
 def reseed(mesh, parts, pmin, pmax, step, V):
-    """Keep between pmin and pmax particles in every owned sub-element.
+    """Keep between pmin and pmax (pmin <= NPAT) particles in every owned sub-element.
 
     Empty-ish sub-elements get new particles (velocity from the nodal field V); over-full ones
     lose the particles with the largest ids.  Returns (number added, number deleted).
     """
     nco = mesh.n_own_cells
+    d = mesh.points.shape[1]
+    nsub = d + 1
     sub = subelement(parts.x, parts.cell, mesh.bary)
-    key = parts.cell * 3 + sub
-    count = np.bincount(key, minlength=3 * nco).reshape(nco, 3)
+    key = parts.cell * nsub + sub
+    count = np.bincount(key, minlength=nsub * nco).reshape(nco, nsub)
     mask = np.ones(len(parts), dtype=bool)
     deleted = 0
     over = count > pmax
@@ -372,27 +643,29 @@ def reseed(mesh, parts, pmin, pmax, step, V):
         deleted = len(drop)
         count = np.minimum(count, pmax)
     need = np.maximum(pmin - count, 0)
-    new = seed(mesh, need, step, np.minimum(count, 3 - need), V) if need.any() else Particles()
+    new = (seed(mesh, need, step, np.minimum(count, n_pattern(d) - need), V) if need.any()
+           else Particles(dim=d))
     if deleted or len(new):
         parts.replace(mask, new)        # one copy of the particle arrays
     return len(new), deleted
 
 
 def initial_particles(mesh, per_sub, V):
-    need = np.full((mesh.n_own_cells, 3), per_sub, dtype=np.int64)
+    need = np.full((mesh.n_own_cells, mesh.points.shape[1] + 1), per_sub, dtype=np.int64)
     return seed(mesh, need, 0, np.zeros_like(need), V)
 
 
 @njit(cache=True, inline="always")
-def _locate_inside(c, x, y, points, cells, bary, nbr, edge_kind):
-    """Locate (x, y) from cell c, clamping it inside the domain at a boundary; ok is False when
-    the point lies beyond this rank's cells."""
-    r, c, l0, l1, l2 = walk(c, x, y, bary, nbr, edge_kind)
+def _locate_inside(c, xp, points, cells, bary, nbr, edge_kind, lam):
+    """Locate the point xp from cell c, clamping it (xp) inside the domain at a boundary; lam
+    gets its coordinates.  Returns (ok, cell), ok False when the point lies beyond this rank's
+    cells."""
+    r, c = _walk(c, xp, bary, nbr, edge_kind, lam)
     if r == HIT_HALO:
-        return False, x, y, c, l0, l1, l2
+        return False, c
     if r != FOUND:
-        x, y, l0, l1, l2 = _clamp(points, cells, c, l0, l1, l2)
-    return True, x, y, c, l0, l1, l2
+        _clamp(points, cells, c, lam, xp)
+    return True, c
 
 
 @njit(cache=True)
@@ -403,36 +676,50 @@ def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary,
     the acceleration integrated along the path, i.e. the increment a particle arriving at the node
     would have brought.  Returns the number of nodes whose path left this rank's cells (those
     keep the value already in out)."""
+    d = points.shape[1]
+    px = np.empty(d)
+    mx = np.empty(d)
+    u0 = np.empty(d)
+    u = np.empty(d)
+    acc = np.empty(d)
+    g = np.empty(d)
+    lam = np.empty(d + 1)
+    mlam = np.empty(d + 1)
     failed = 0
     for q in range(len(nodes)):
         i = nodes[q]
         c = node_cell[i]
-        px, py = points[i, 0], points[i, 1]
-        l0, l1, l2 = _lam(bary, c, px, py)
-        u0x, u0y = _interp(V, cells, c, l0, l1, l2)
-        n = int(np.ceil(np.sqrt(u0x * u0x + u0y * u0y) * dt / (courant * node_h[i])))
+        for a in range(d):
+            px[a] = points[i, a]
+            g[a] = 0.0
+        _lam(bary, c, px, lam)
+        _interp(V, cells, c, lam, u0)
+        s = u0[0] * u0[0]
+        for a in range(1, d):
+            s += u0[a] * u0[a]
+        n = int(np.ceil(np.sqrt(s) * dt / (courant * node_h[i])))
         n = min(max(n, 1), max_sub)
         hs = dt / n
-        gx, gy = 0.0, 0.0
         ok = True
         for _ in range(n):
-            ux, uy = _interp(V, cells, c, l0, l1, l2)
-            ok, mx, my, cm, m0, m1, m2 = _locate_inside(c, px - 0.5 * hs * ux, py - 0.5 * hs * uy,
-                                                        points, cells, bary, nbr, edge_kind)
+            _interp(V, cells, c, lam, u)
+            for a in range(d):
+                mx[a] = px[a] - 0.5 * hs * u[a]
+            ok, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam)
             if not ok:
                 break
-            ux, uy = _interp(V, cells, cm, m0, m1, m2)
-            ax, ay = _interp(A, cells, cm, m0, m1, m2)
-            gx += hs * ax
-            gy += hs * ay
-            ok, px, py, c, l0, l1, l2 = _locate_inside(c, px - hs * ux, py - hs * uy, points, cells,
-                                                       bary, nbr, edge_kind)
+            _interp(V, cells, cm, mlam, u)
+            _interp(A, cells, cm, mlam, acc)
+            for a in range(d):
+                g[a] += hs * acc[a]
+                px[a] = px[a] - hs * u[a]
+            ok, c = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam)
             if not ok:
                 break
         if not ok:
             failed += 1
             continue
-        vx, vy = _interp(V, cells, c, l0, l1, l2)
-        out[i, 0] = vx + gx - u0x
-        out[i, 1] = vy + gy - u0y
+        _interp(V, cells, c, lam, u)
+        for a in range(d):
+            out[i, a] = u[a] + g[a] - u0[a]
     return failed

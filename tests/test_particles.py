@@ -132,3 +132,323 @@ def test_walk_around_a_reentrant_corner():
     assert r == P.FOUND
     assert m.cell_gid[c] == 1
     assert min(l0, l1, l2) >= 0
+
+
+# ------------------------------------------------------------------------- tetrahedra (d = 3)
+from types import SimpleNamespace  # noqa: E402
+
+from pfem2mpi import simplex  # noqa: E402
+
+
+def cube_mesh(n, open_x1=False):
+    """The unit cube on an n^3 grid, each sub-cube split into the 6 Kuhn tetrahedra (one per
+    order in which the path from its corner 000 to 111 adds the unit steps: conforming), with
+    geometry, neighbours across faces and boundary face kinds (WALL, or OPEN on x = 1)."""
+    g = np.arange(n + 1)
+    I, J, K = np.meshgrid(g, g, g, indexing="ij")
+    points = np.stack([I.ravel(), J.ravel(), K.ravel()], 1) / n
+    node = lambda i, j, k: (i * (n + 1) + j) * (n + 1) + k  # noqa: E731
+    cells = []
+    for i, j, k in np.ndindex(n, n, n):
+        for perm in ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)):
+            v = np.array([i, j, k])
+            tet = [node(*v)]
+            for a in perm:
+                v = v.copy()
+                v[a] += 1
+                tet.append(node(*v))
+            cells.append(tet)
+    cells = np.array(cells, dtype=np.int64)
+    vol = simplex.signed_measure(points[cells])
+    cells[vol < 0] = cells[vol < 0][:, [0, 2, 1, 3]]           # positively oriented
+    vol, bary, grad, h = simplex.cell_geometry(points, cells)
+    # neighbours: the two (cell, face) with the same sorted vertex tuple
+    faces = np.sort(cells[:, simplex.FACES[3]], axis=2).reshape(-1, 3)
+    _, inv, cnt = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    order = np.argsort(inv, kind="stable")
+    nbr = np.full(4 * len(cells), -1, dtype=np.int64)
+    shared = cnt[inv[order]] == 2
+    a, b = order[shared][0::2], order[shared][1::2]
+    assert np.array_equal(inv[a], inv[b])
+    nbr[a], nbr[b] = b // 4, a // 4
+    nbr = nbr.reshape(-1, 4)
+    kind = np.where(nbr == -1, WALL, -1)
+    if open_x1:
+        centre = points[cells[:, simplex.FACES[3]]].mean(axis=2)   # (nc, 4, 3) face centroids
+        kind[(nbr == -1) & (centre[..., 0] > 1 - 1e-12)] = OPEN
+    return SimpleNamespace(points=points, cells=cells, bary=bary, grad=grad, h=h, vol=vol, nbr=nbr,
+                           edge_kind=kind, n_own_cells=len(cells), n_cells=len(cells),
+                           cell_gid=np.arange(len(cells)), n_own_nodes=len(points),
+                           n_nodes=len(points))
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return cube_mesh(3, open_x1=True)
+
+
+def lam3(m, cell, x):
+    return m.bary[cell, :, 0] + np.einsum("pka,pa->pk", m.bary[cell, :, 1:], x)
+
+
+def test_cube_mesh_is_a_conforming_tet_mesh(cube):
+    m = cube
+    assert m.cells.shape == (6 * 27, 4)
+    assert m.vol.min() > 0 and np.isclose(m.vol.sum(), 1.0)
+    assert np.allclose(m.vol, 1 / 162)
+    assert (m.nbr == -1).sum() == 6 * 2 * 9          # 2 boundary triangles per boundary square
+    assert (m.edge_kind == OPEN).sum() == 2 * 9
+    # neighbours are symmetric
+    c, k = np.nonzero(m.nbr >= 0)
+    assert all(c[i] in m.nbr[m.nbr[c[i], k[i]]] for i in range(len(c)))
+
+
+def test_walk_finds_the_containing_tet(cube):
+    m = cube
+    rng = np.random.default_rng(3)
+    for x in rng.uniform(0.001, 0.999, size=(200, 3)):
+        start = int(rng.integers(len(m.cells)))
+        r, c, *lam = P.walk(start, x[0], x[1], x[2], m.bary, m.nbr, m.edge_kind)
+        assert r == P.FOUND
+        brute = np.flatnonzero(lam3(m, np.arange(len(m.cells)), np.tile(x, (len(m.cells), 1))).min(axis=1)
+                               >= -1e-12)
+        assert c in brute
+        assert len(lam) == 4 and sum(lam) == pytest.approx(1.0)
+        assert np.allclose(np.array(lam) @ m.points[m.cells[c]], x, atol=1e-14)
+    # beyond the wall x = 0, beyond the open face x = 1
+    assert P.walk(0, -0.5, 0.5, 0.5, m.bary, m.nbr, m.edge_kind)[0] == P.HIT_WALL
+    assert P.walk(0, 1.5, 0.5, 0.5, m.bary, m.nbr, m.edge_kind)[0] == P.HIT_OPEN
+    halo = m.nbr.copy()
+    halo[halo == -1] = -2
+    assert P.walk(0, 1.5, 0.5, 0.5, m.bary, halo, m.edge_kind)[0] == P.HIT_HALO
+
+
+def test_subelement_is_the_largest_coordinate_3d(cube):
+    m = cube
+    rng = np.random.default_rng(4)
+    cell = rng.integers(len(m.cells), size=500)
+    lam = rng.dirichlet([1, 1, 1, 1], size=500)
+    x = np.einsum("pk,pkd->pd", lam, m.points[m.cells[cell]])
+    sub = P.subelement(x, cell, m.bary)
+    assert np.array_equal(sub, lam.argmax(axis=1))
+    # a hand-made point: lambda = (0.1, 0.2, 0.6, 0.1) in cell 5 is in the sub-element of vertex 2
+    x = np.array([[0.1, 0.2, 0.6, 0.1]]) @ m.points[m.cells[5]]
+    assert P.subelement(x, np.array([5]), m.bary)[0] == 2
+
+
+def test_seeding_3d_counts_positions_and_ids(cube):
+    m = cube
+    nc = len(m.cells)
+    assert P.n_pattern(3) == 4 and P.n_pattern(2) == 3
+    V = np.tile([0.1, 0.2, 0.3], (len(m.points), 1))
+    parts = P.initial_particles(m, 4, V)
+    assert parts.dim == 3 and parts.x.shape == (16 * nc, 3) and parts.v.shape == (16 * nc, 3)
+    assert np.allclose(parts.v, [0.1, 0.2, 0.3])
+    bad, counts = P.audit(parts.x, parts.cell, m.bary, nc, 1e-12)
+    assert bad == -1 and counts.shape == (nc, 4) and (counts == 4).all()
+    # ids: ((step 4 Nc + 4 c + s) 4 + j), unique; the particle lies in sub-element s, at PATTERN[j]
+    assert len(np.unique(parts.pid)) == len(parts)
+    j, s, c = parts.pid % 4, (parts.pid // 4) % 4, parts.pid // 16
+    assert np.array_equal(c, parts.cell)
+    assert np.array_equal(P.subelement(parts.x, parts.cell, m.bary), s)
+    lam = lam3(m, parts.cell, parts.x)
+    rows = np.arange(len(parts))
+    assert np.allclose(lam[rows, s], P.PATTERNS[3][j, 0], atol=1e-13)
+    others = lam.copy()
+    others[rows, s] = -1
+    assert (lam[rows, s] - others.max(axis=1)).min() > 0.09       # well inside the sub-element
+    assert np.allclose(lam.sum(axis=1), 1.0)
+    # the same cells seeded on a "rank" holding only some of them, in another order: same ids
+    # and positions
+    sel = np.arange(nc)[::-3][:20]
+    sub = SimpleNamespace(points=m.points, cells=m.cells[sel], bary=m.bary[sel], n_own_cells=len(sel),
+                          n_cells=nc, cell_gid=sel)
+    p2 = P.seed(sub, np.full((len(sel), 4), 2), 7, np.ones((len(sel), 4), dtype=np.int64), V)
+    p1 = P.seed(m, np.full((nc, 4), 2), 7, np.ones((nc, 4), dtype=np.int64), V)
+    o1, o2 = np.argsort(p1.pid), np.argsort(p2.pid)
+    common = np.isin(p1.pid[o1], p2.pid)
+    assert common.sum() == len(p2) == 8 * len(sel)
+    assert np.array_equal(p1.x[o1][common], p2.x[o2])
+    assert p2.pid.min() >= 7 * 4 * nc * 4 and set(p2.pid % 4) == {1, 2}
+
+
+def test_reseed_3d(cube):
+    m = cube
+    nc = len(m.cells)
+    V = np.zeros((len(m.points), 3))
+    parts = P.initial_particles(m, 3, V)
+    sub = P.subelement(parts.x, parts.cell, m.bary)
+    parts.keep(~((parts.cell == 4) & (sub == 3)))      # empty one sub-element
+    added, deleted = P.reseed(m, parts, 1, 2, step=2, V=V)
+    assert added == 1 and deleted == 4 * nc - 1
+    _, counts = P.audit(parts.x, parts.cell, m.bary, nc, 1e-12)
+    assert counts.min() == 1 and counts.max() == 2 and counts[4, 3] == 1
+    assert len(np.unique(parts.pid)) == len(parts)
+    assert parts.pid.max() == ((2 * 4 * nc + 4 * 4 + 3) * 4 + 0)        # the new particle, j = 0
+
+
+def transport3(m, V, A, dt, steps, courant=0.25, per_sub=2):
+    parts = P.initial_particles(m, per_sub, V)
+    x0, v0 = parts.x.copy(), parts.v.copy()
+    for _ in range(steps):
+        P.substeps(parts.x, parts.cell, V, dt, courant, 50, m.points, m.cells, m.bary, m.h,
+                   parts.nsub, parts.dts)
+        parts.status[:] = P.ACTIVE
+        P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+                 m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells)
+    return parts, x0, v0
+
+
+def test_uniform_field_moves_tets_particles_by_V_dt(cube):
+    m = cube
+    U = np.array([0.3, -0.2, 0.1])
+    V = np.tile(U, (len(m.points), 1))
+    a = np.array([1.0, -2.0, 0.5])
+    A = np.tile(a, (len(m.points), 1))
+    dt, steps = 0.1, 2
+    parts, x0, v0 = transport3(m, V, A, dt, steps)
+    end = x0 + steps * dt * U
+    inside = (end > 1e-3).all(axis=1) & (end < 1 - 1e-3).all(axis=1)
+    # the path of a particle that ends inside stays inside (a convex domain)
+    done = parts.status == P.DONE
+    assert inside.sum() > 0.5 * len(parts) and done[inside].all()
+    assert np.abs(parts.x[inside] - end[inside]).max() < 1e-14
+    assert np.abs(parts.v[inside] - (U + steps * dt * a)).max() < 1e-14
+    assert P.audit(parts.x[done], parts.cell[done], m.bary, m.n_own_cells, 1e-12)[0] == -1
+    assert (parts.nsub[done] == 0).all() and (parts.status[~done] == P.OUTFLOW).all()
+    # the sub-steps follow |V| dt / (h courant), h = 1/3: ceil(0.374 * 3 / 0.25) = 5
+    fresh = P.initial_particles(m, 1, V)
+    P.substeps(fresh.x, fresh.cell, V, 1.0, 0.25, 50, m.points, m.cells, m.bary, m.h, fresh.nsub,
+               fresh.dts)
+    assert (fresh.nsub == 5).all() and np.allclose(fresh.dts, 0.2)
+
+
+def test_constant_acceleration_integrates_velocity_3d(cube):
+    m = cube
+    V = np.zeros((len(m.points), 3))
+    A = np.tile([1.0, 2.0, -3.0], (len(m.points), 1))
+    parts, x0, _ = transport3(m, V, A, 0.05, 4)
+    assert np.abs(parts.v - [0.2, 0.4, -0.6]).max() < 1e-14
+    assert np.array_equal(parts.x, x0)
+    assert (parts.status == P.DONE).all()
+
+
+def test_wall_clamps_and_open_face_gives_outflow_3d(cube):
+    m = cube
+    # one particle per cell at the cell centroid: push them all by -x 2 (through the wall x = 0)
+    # and +x 2 (out through the open face x = 1) in one sub-step
+    cell = np.arange(len(m.cells))
+    x = m.points[m.cells].mean(axis=1)
+    for U, st in (([-2.0, 0.0, 0.0], P.DONE), ([2.0, 0.0, 0.0], P.OUTFLOW)):
+        V = np.tile(U, (len(m.points), 1))
+        A = np.tile([0.0, 0.0, 5.0], (len(m.points), 1))
+        parts = P.Particles(len(cell), x=x, v=np.zeros_like(x), cell=cell)
+        assert parts.dim == 3
+        parts.nsub[:] = 1
+        parts.dts[:] = 1.0
+        taken, over = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V,
+                               A, m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells)
+        assert taken == len(cell) and over == 0
+        assert (parts.status == st).all()
+        if st == P.DONE:
+            # held just inside the wall x = 0 (coordinates >= 1e-6 renormalised), with the local V
+            assert parts.x[:, 0].max() < 1e-5 and parts.x[:, 0].min() > 0
+            lam = lam3(m, parts.cell, parts.x)
+            assert lam.min() > 1e-7            # >= 1e-6 / (sum of the clipped coordinates)
+            assert np.abs(parts.v - U).max() < 1e-14    # the acceleration dropped: v = V
+        else:
+            assert np.allclose(parts.x, x + U) and np.allclose(parts.v, [0.0, 0.0, 5.0])
+
+
+def test_audit_3d(cube):
+    m = cube
+    nc = len(m.cells)
+    parts = P.initial_particles(m, 2, np.zeros((len(m.points), 3)))
+    bad, counts = P.audit(parts.x, parts.cell, m.bary, nc, 1e-9)
+    assert bad == -1 and counts.sum() == len(parts) == 8 * nc and (counts == 2).all()
+    parts.cell[10] = (parts.cell[10] + nc // 2) % nc     # a far cell: outside it
+    parts.cell[20] = nc                                  # not an owned cell
+    bad, counts = P.audit(parts.x, parts.cell, m.bary, nc, 1e-9)
+    assert bad == 10 and counts.sum() == 8 * nc - 1
+    assert P.audit(parts.x[11:], parts.cell[11:], m.bary, nc, 1e-9)[0] == 20 - 11
+
+
+def test_interpolate_linear_field_3d(cube):
+    m = cube
+    B = np.array([[1.0, 2.0, -1.0], [0.5, -3.0, 2.0], [4.0, 0.0, 1.5]])
+    c0 = np.array([0.25, -1.0, 2.0])
+    f = c0 + m.points @ B.T
+    parts = P.initial_particles(m, 4, np.zeros((len(m.points), 3)))
+    out = np.empty_like(parts.x)
+    P.interpolate(f, parts.x, parts.cell, m.cells, m.bary, out)
+    assert np.abs(out - (c0 + parts.x @ B.T)).max() < 1e-13
+    # and its value at one hand-made point: the centroid of cell 0
+    xc = m.points[m.cells[0]].mean(axis=0)
+    P.interpolate(f, xc[None], np.array([0]), m.cells, m.bary, out[:1])
+    assert np.allclose(out[0], f[m.cells[0]].mean(axis=0), rtol=0, atol=1e-14)
+
+
+def test_backtrack_uniform_field_3d(cube):
+    m = cube
+    V = np.tile([0.5, 0.2, -0.1], (len(m.points), 1))
+    A = np.tile([0.5, -1.0, 2.0], (len(m.points), 1))
+    node_cell = np.zeros(len(m.points), dtype=np.int64)
+    node_cell[m.cells.ravel()] = np.repeat(np.arange(len(m.cells)), 4)
+    node_h = np.full(len(m.points), np.inf)
+    np.minimum.at(node_h, m.cells.ravel(), np.repeat(m.h, 4))
+    interior = np.flatnonzero((np.abs(m.points - 0.5) < 0.4).all(axis=1))
+    assert len(interior) == 8
+    out = np.full((len(m.points), 3), np.nan)
+    failed = P.backtrack(interior, node_cell, V, A, 0.4, 0.25, 50, m.points, m.cells, m.bary,
+                         m.nbr, m.edge_kind, node_h, out)
+    assert failed == 0
+    assert np.abs(out[interior] - [0.2, -0.4, 0.8]).max() < 1e-13
+    assert np.isnan(np.delete(out, interior, axis=0)).all()
+    # a path into the wall x = 0 ends clamped there: a linear V = (x, 0, 0) brings V(x_d) - V(x_i)
+    V2 = np.zeros_like(V)
+    V2[:, 0] = 1.0 + m.points[:, 0]
+    out2 = np.full((len(m.points), 3), np.nan)
+    node = int(np.flatnonzero(np.all(np.isclose(m.points, [1 / 3, 1 / 3, 1 / 3]), axis=1))[0])
+    assert P.backtrack(np.array([node]), node_cell, V2, 0 * A, 5.0, 0.25, 50, m.points, m.cells,
+                       m.bary, m.nbr, m.edge_kind, node_h, out2) == 0
+    assert out2[node, 0] == pytest.approx(1.0 - 4 / 3, abs=1e-5) and out2[node, 1:] == pytest.approx(0)
+
+
+def test_particles_dimension():
+    p = P.Particles(3, dim=3)
+    assert p.x.shape == (3, 3) and p.v.shape == (3, 3)
+    q = P.Particles(2, x=np.ones((2, 3)), pid=[5, 6])
+    assert q.dim == 3 and q.v.shape == (2, 3)
+    p.extend(q)
+    assert len(p) == 5 and np.array_equal(p.pid, [0, 0, 0, 5, 6]) and p.x[3:].sum() == 6
+    p.extend(P.Particles())               # nothing to add: any dimension
+    assert len(p) == 5
+    with pytest.raises(ValueError):
+        p.extend(P.Particles(1))
+    p.keep(p.pid > 0)
+    assert np.array_equal(p.pid, [5, 6]) and p.x.shape == (2, 3)
+    assert P.Particles().dim == 2 and P.Particles(4).x.shape == (4, 2)
+
+
+def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
+    """2D runs the unrolled kernel; the generic one gives the same paths (to rounding)."""
+    m = cavity
+    xc = m.points - 0.5
+    V = np.stack([-xc[:, 1], xc[:, 0]], 1) + [0.3, 0.1]
+    A = np.stack([np.sin(3 * m.points[:, 0]), m.points[:, 1]], 1)
+    kind = np.where(m.edge_bnd >= 0, np.where(m.points[m.cells][:, :, 0].mean(1)[:, None] > 0.5, OPEN, WALL), -1)
+    res = []
+    for kernel in (P._advect_tri, P._advect):
+        parts = P.initial_particles(m, 2, V)
+        P.substeps(parts.x, parts.cell, V, 0.3, 0.25, 50, m.points, m.cells, m.bary, m.h,
+                   parts.nsub, parts.dts)
+        parts.status[:] = P.ACTIVE
+        r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+                   m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
+        res.append((r, parts))
+    (r1, p1), (r2, p2) = res
+    assert r1 == r2 and r1[0] > len(p1)
+    assert np.array_equal(p1.status, p2.status) and np.array_equal(p1.cell, p2.cell)
+    assert (p1.status == P.OUTFLOW).sum() > 0 and (p1.status == P.DONE).sum() > 0
+    assert np.abs(p1.x - p2.x).max() < 1e-13 and np.abs(p1.v - p2.v).max() < 1e-13
