@@ -136,41 +136,53 @@ def _compact(mask, a, n):
 
 
 # ----------------------------------------------------------------------------- numba kernels
+# The kernels take the dimension as their last argument D = DIM[d], a tuple of length d: numba
+# compiles (and caches) one machine code per dimension with d = len(D) a constant, so the loops
+# over the d + 1 vertices and the d coordinates are unrolled (about 2-5 times faster than with
+# d read from an array shape).  The public functions below (substeps, advect, ...) add D.
+DIM = {2: (0, 0), 3: (0, 0, 0)}
+
+
+def _dim(a):
+    """D for the (n, d) array a."""
+    return DIM[a.shape[1]]
+
+
 # Helpers on one point: xp (d,) its coordinates, lam (d + 1,) its barycentric coordinates in a
 # cell.  Sums are accumulated in the order of the vertices, starting from the first term.
 
-@njit(cache=True, inline="always")
-def _lam(bary, c, xp, lam):
+@njit(cache=True)
+def _lam(bary, c, xp, lam, D):
     """lam = barycentric coordinates of the point xp in cell c."""
-    for k in range(lam.shape[0]):
+    for k in range(len(D) + 1):
         s = bary[c, k, 0]
-        for a in range(xp.shape[0]):
+        for a in range(len(D)):
             s += bary[c, k, 1 + a] * xp[a]
         lam[k] = s
 
 
-@njit(cache=True, inline="always")
-def _interp(f, cells, c, lam, out):
+@njit(cache=True)
+def _interp(f, cells, c, lam, out, D):
     """out = P1 interpolation of the nodal field f (n, d) in cell c at coordinates lam."""
-    for a in range(out.shape[0]):
+    for a in range(len(D)):
         s = lam[0] * f[cells[c, 0], a]
-        for k in range(1, lam.shape[0]):
+        for k in range(1, len(D) + 1):
             s += lam[k] * f[cells[c, k], a]
         out[a] = s
 
 
-@njit(cache=True, inline="always")
-def _argmax(lam):
+@njit(cache=True)
+def _argmax(lam, D):
     """The sub-element: the first k of largest lam[k]."""
     k = 0
-    for j in range(1, lam.shape[0]):
+    for j in range(1, len(D) + 1):
         if lam[j] > lam[k]:
             k = j
     return k
 
 
-@njit(cache=True, inline="always")
-def _walk(c, xp, bary, nbr, edge_kind, lam):
+@njit(cache=True)
+def _walk(c, xp, bary, nbr, edge_kind, lam, D):
     """Walk from cell c towards the point xp across the face of most negative barycentric
     coordinate; lam gets the coordinates of xp in the cell returned.
 
@@ -178,9 +190,9 @@ def _walk(c, xp, bary, nbr, edge_kind, lam):
     when the point lies beyond a wall / open boundary face; HIT_HALO and the last local cell
     when the walk leaves this rank's cells.
     """
-    nf = lam.shape[0]
+    nf = len(D) + 1
     for _ in range(MAX_WALK):
-        _lam(bary, c, xp, lam)
+        _lam(bary, c, xp, lam, D)
         k = 0
         m = lam[0]
         for j in range(1, nf):
@@ -204,14 +216,14 @@ def _walk(c, xp, bary, nbr, edge_kind, lam):
             return (HIT_OPEN if edge_kind[c, k] == 1 else HIT_WALL), c
         else:
             return HIT_HALO, c
-    _lam(bary, c, xp, lam)
+    _lam(bary, c, xp, lam, D)
     return HIT_WALL, c
 
 
 @njit(cache=True)
-def _walk_point(c, xp, bary, nbr, edge_kind):
-    lam = np.empty(bary.shape[1])
-    r, c = _walk(c, xp, bary, nbr, edge_kind, lam)
+def _walk_point(c, xp, bary, nbr, edge_kind, D):
+    lam = np.empty(len(D) + 1)
+    r, c = _walk(c, xp, bary, nbr, edge_kind, lam, D)
     return r, c, lam
 
 
@@ -219,31 +231,31 @@ def walk(c, *args):
     """walk(c, x_0, ..., x_{d-1}, bary, nbr, edge_kind): locate the point x from cell c (see
     _walk).  Returns (result, cell, lambda_0, ..., lambda_d) (the kernels call _walk)."""
     *xs, bary, nbr, edge_kind = args
-    r, c, lam = _walk_point(c, np.array(xs, dtype=np.float64), bary, nbr, edge_kind)
+    r, c, lam = _walk_point(c, np.array(xs, dtype=np.float64), bary, nbr, edge_kind, DIM[len(xs)])
     return (int(r), int(c), *lam)
 
 
-@njit(cache=True, inline="always")
-def _clamp(points, cells, c, lam, xp):
+@njit(cache=True)
+def _clamp(points, cells, c, lam, xp, D):
     """The point of cell c with coordinates lam clipped to >= 1e-6 and renormalised (a point
     beyond a wall is brought back just inside): lam and xp get its coordinates."""
     s = 0.0
-    for k in range(lam.shape[0]):
+    for k in range(len(D) + 1):
         lam[k] = max(lam[k], 1e-6)
         s = lam[k] if k == 0 else s + lam[k]
-    for k in range(lam.shape[0]):
+    for k in range(len(D) + 1):
         lam[k] = lam[k] / s
-    for a in range(xp.shape[0]):
+    for a in range(len(D)):
         t = lam[0] * points[cells[c, 0], a]
-        for k in range(1, lam.shape[0]):
+        for k in range(1, len(D) + 1):
             t += lam[k] * points[cells[c, k], a]
         xp[a] = t
 
 
 @njit(cache=True)
-def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts):
+def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, D):
     """Sub-steps per particle from its local Courant number |V| dt / h."""
-    d = x.shape[1]
+    d = len(D)
     xp = np.empty(d)
     u = np.empty(d)
     lam = np.empty(d + 1)
@@ -251,8 +263,8 @@ def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts
         c = cell[p]
         for a in range(d):
             xp[a] = x[p, a]
-        _lam(bary, c, xp, lam)
-        _interp(V, cells, c, lam, u)
+        _lam(bary, c, xp, lam, D)
+        _interp(V, cells, c, lam, u, D)
         s = u[0] * u[0]
         for a in range(1, d):
             s += u[a] * u[a]
@@ -264,7 +276,7 @@ def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts
 
 
 @njit(cache=True, fastmath=True)
-def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
+def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells, D):
     """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
     acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
     step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
@@ -278,7 +290,7 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
     Returns the number of sub-steps taken and of halo overruns (a midpoint beyond the ghost layer,
     integrated with an Euler sub-step instead).
     """
-    d = x.shape[1]
+    d = len(D)
     px = np.empty(d)        # position, velocity of the particle
     pv = np.empty(d)
     u = np.empty(d)         # V, A at the midpoint
@@ -299,7 +311,7 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
             px[a] = x[p, a]
             pv[a] = v[p, a]
         if st == UNLOCATED:
-            r, c = _walk(c, px, bary, nbr, edge_kind, lam)
+            r, c = _walk(c, px, bary, nbr, edge_kind, lam, D)
             if r == HIT_OPEN:
                 status[p] = OUTFLOW
                 continue
@@ -307,19 +319,19 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
                 cell[p] = c
                 continue
             if r == HIT_WALL:
-                _clamp(points, cells, c, lam, px)
-                _interp(V, cells, c, lam, pv)
+                _clamp(points, cells, c, lam, px, D)
+                _interp(V, cells, c, lam, pv, D)
             st = ACTIVE
         else:
-            _lam(bary, c, px, lam)
+            _lam(bary, c, px, lam, D)
         n_left = nsub[p]
         hs = dts[p]
         while n_left > 0:
             # lam are the coordinates of px in c
-            _interp(V, cells, c, lam, u)
+            _interp(V, cells, c, lam, u, D)
             for a in range(d):
                 mx[a] = px[a] + 0.5 * hs * u[a]
-            r, cm = _walk(c, mx, bary, nbr, edge_kind, mlam)
+            r, cm = _walk(c, mx, bary, nbr, edge_kind, mlam, D)
             if r == HIT_HALO:
                 if c >= n_own_cells:
                     st = MIGRATE
@@ -329,12 +341,12 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
                 for k in range(d + 1):
                     mlam[k] = lam[k]
             elif r != FOUND:
-                _clamp(points, cells, cm, mlam, mx)
-            _interp(V, cells, cm, mlam, u)
-            _interp(A, cells, cm, mlam, acc)
+                _clamp(points, cells, cm, mlam, mx, D)
+            _interp(V, cells, cm, mlam, u, D)
+            _interp(A, cells, cm, mlam, acc, D)
             for a in range(d):
                 nx[a] = px[a] + hs * u[a]
-            r, cn = _walk(c, nx, bary, nbr, edge_kind, nlam)
+            r, cn = _walk(c, nx, bary, nbr, edge_kind, nlam, D)
             if r == HIT_HALO and c >= n_own_cells:
                 st = MIGRATE
                 break
@@ -354,12 +366,13 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
                 c = cn
                 break
             if r == HIT_WALL:
-                _clamp(points, cells, cn, nlam, nx)
-                _interp(V, cells, cn, nlam, pv)
+                _clamp(points, cells, cn, nlam, nx, D)
+                _interp(V, cells, cn, nlam, pv, D)
             for a in range(d):
                 px[a] = nx[a]
             c = cn
-            lam, nlam = nlam, lam
+            for k in range(d + 1):
+                lam[k] = nlam[k]
         if st == ACTIVE:
             st = DONE if c < n_own_cells else MIGRATE
         status[p] = st
@@ -379,9 +392,11 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
     generic kernel moves 2D particles by a few ulps differently (about as fast, see
     jobs/bench_streamlines.py); the unrolled one keeps the 2D results of before 3D support.
     """
-    kernel = _advect_tri if x.shape[1] == 2 else _advect
-    return kernel(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
-                  n_own_cells)
+    if x.shape[1] == 2:
+        return _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
+                           n_own_cells)
+    return _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
+                   n_own_cells, _dim(x))
 
 
 # ------------------------------------------------------------- the triangle streamline kernel
@@ -533,26 +548,26 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, e
 
 
 @njit(cache=True)
-def subelement(x, cell, bary):
+def _subelement(x, cell, bary, D):
     """Sub-element (0 .. d: the vertex with the largest barycentric coordinate) of each particle."""
-    d = x.shape[1]
+    d = len(D)
     xp = np.empty(d)
     lam = np.empty(d + 1)
     out = np.empty(len(cell), dtype=np.int64)
     for p in range(len(cell)):
         for a in range(d):
             xp[a] = x[p, a]
-        _lam(bary, cell[p], xp, lam)
-        out[p] = _argmax(lam)
+        _lam(bary, cell[p], xp, lam, D)
+        out[p] = _argmax(lam, D)
     return out
 
 
 @njit(cache=True)
-def audit(x, cell, bary, n_own_cells, tol):
+def _audit(x, cell, bary, n_own_cells, tol, D):
     """Invariants of the particle set after a step: every particle sits in an owned cell and
     inside it (barycentric coordinates >= -tol), and the count per sub-element.  Returns
     (index of the first bad particle or -1, counts (n_own_cells, d + 1))."""
-    d = x.shape[1]
+    d = len(D)
     xp = np.empty(d)
     lam = np.empty(d + 1)
     counts = np.zeros((n_own_cells, d + 1), dtype=np.int64)
@@ -565,27 +580,52 @@ def audit(x, cell, bary, n_own_cells, tol):
             continue
         for a in range(d):
             xp[a] = x[p, a]
-        _lam(bary, c, xp, lam)
-        if lam.min() < -tol and bad < 0:
+        _lam(bary, c, xp, lam, D)
+        lo = lam[0]
+        for k in range(1, d + 1):
+            lo = min(lo, lam[k])
+        if lo < -tol and bad < 0:
             bad = p
-        counts[c, _argmax(lam)] += 1
+        counts[c, _argmax(lam, D)] += 1
     return bad, counts
 
 
 @njit(cache=True)
-def interpolate(f, x, cell, cells, bary, out):
+def _interpolate(f, x, cell, cells, bary, out, D):
     """out[p] = P1 interpolation of the nodal field f (nl, d) at particle p."""
-    d = x.shape[1]
+    d = len(D)
     xp = np.empty(d)
     lam = np.empty(d + 1)
-    fp = np.empty(f.shape[1])
+    fp = np.empty(d)
     for p in range(len(cell)):
         for a in range(d):
             xp[a] = x[p, a]
-        _lam(bary, cell[p], xp, lam)
-        _interp(f, cells, cell[p], lam, fp)
-        for a in range(f.shape[1]):
+        _lam(bary, cell[p], xp, lam, D)
+        _interp(f, cells, cell[p], lam, fp, D)
+        for a in range(d):
             out[p, a] = fp[a]
+
+
+def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts):
+    """Sub-steps per particle from its local Courant number |V| dt / h: nsub, dts."""
+    _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, _dim(x))
+
+
+def subelement(x, cell, bary):
+    """Sub-element (0 .. d: the vertex with the largest barycentric coordinate) of each particle."""
+    return _subelement(x, cell, bary, _dim(x))
+
+
+def audit(x, cell, bary, n_own_cells, tol):
+    """(index of the first particle outside its owned cell or -1, counts (n_own_cells, d + 1))."""
+    return _audit(x, cell, bary, n_own_cells, tol, _dim(x))
+
+
+def interpolate(f, x, cell, cells, bary, out):
+    """out[p] = P1 interpolation of the nodal field f (nl, d) at particle p (x (n, d))."""
+    if f.shape[1] != x.shape[1]:
+        raise ValueError(f"interpolate: field width {f.shape[1]} != dimension {x.shape[1]}")
+    _interpolate(f, x, cell, cells, bary, out, _dim(x))
 
 
 # ---------------------------------------------------------------------------- seeding
@@ -655,28 +695,28 @@ def initial_particles(mesh, per_sub, V):
     return seed(mesh, need, 0, np.zeros_like(need), V)
 
 
-@njit(cache=True, inline="always")
-def _locate_inside(c, xp, points, cells, bary, nbr, edge_kind, lam):
+@njit(cache=True)
+def _locate_inside(c, xp, points, cells, bary, nbr, edge_kind, lam, D):
     """Locate the point xp from cell c, clamping it (xp) inside the domain at a boundary; lam
     gets its coordinates.  Returns (ok, cell), ok False when the point lies beyond this rank's
     cells."""
-    r, c = _walk(c, xp, bary, nbr, edge_kind, lam)
+    r, c = _walk(c, xp, bary, nbr, edge_kind, lam, D)
     if r == HIT_HALO:
         return False, c
     if r != FOUND:
-        _clamp(points, cells, c, lam, xp)
+        _clamp(points, cells, c, lam, xp, D)
     return True, c
 
 
 @njit(cache=True)
-def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
-              node_h, out):
+def _backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
+               node_h, out, D):
     """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
     backwards from the node for dt (midpoint sub-steps) and set out[i] = V(x_d) - V(x_i) plus
     the acceleration integrated along the path, i.e. the increment a particle arriving at the node
     would have brought.  Returns the number of nodes whose path left this rank's cells (those
     keep the value already in out)."""
-    d = points.shape[1]
+    d = len(D)
     px = np.empty(d)
     mx = np.empty(d)
     u0 = np.empty(d)
@@ -692,8 +732,8 @@ def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary,
         for a in range(d):
             px[a] = points[i, a]
             g[a] = 0.0
-        _lam(bary, c, px, lam)
-        _interp(V, cells, c, lam, u0)
+        _lam(bary, c, px, lam, D)
+        _interp(V, cells, c, lam, u0, D)
         s = u0[0] * u0[0]
         for a in range(1, d):
             s += u0[a] * u0[a]
@@ -702,24 +742,31 @@ def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary,
         hs = dt / n
         ok = True
         for _ in range(n):
-            _interp(V, cells, c, lam, u)
+            _interp(V, cells, c, lam, u, D)
             for a in range(d):
                 mx[a] = px[a] - 0.5 * hs * u[a]
-            ok, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam)
+            ok, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam, D)
             if not ok:
                 break
-            _interp(V, cells, cm, mlam, u)
-            _interp(A, cells, cm, mlam, acc)
+            _interp(V, cells, cm, mlam, u, D)
+            _interp(A, cells, cm, mlam, acc, D)
             for a in range(d):
                 g[a] += hs * acc[a]
                 px[a] = px[a] - hs * u[a]
-            ok, c = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam)
+            ok, c = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam, D)
             if not ok:
                 break
         if not ok:
             failed += 1
             continue
-        _interp(V, cells, c, lam, u)
+        _interp(V, cells, c, lam, u, D)
         for a in range(d):
             out[i, a] = u[a] + g[a] - u0[a]
     return failed
+
+
+def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
+              node_h, out):
+    """See _backtrack; returns the number of nodes whose path left this rank's cells."""
+    return _backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr,
+                      edge_kind, node_h, out, _dim(points))

@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from .parallel import sum_ghosts
+from .particles import DIM
 
 
 def nmom(d):
@@ -36,10 +37,11 @@ def _offsets(d):
     return s2, f0, f0 + d
 
 
+# the kernels take the dimension as D = particles.DIM[d] (d = len(D) a compile-time constant)
 @njit(cache=True)
-def moments(x, f, cell, cells, bary, points, mom):
+def _moments(x, f, cell, cells, bary, points, mom, D):
     """Add each particle's weighted moments to the node of its sub-element."""
-    d = x.shape[1]
+    d = len(D)
     s2, f0, f1 = _offsets(d)
     lam = np.empty(d + 1)
     dx = np.empty(d)
@@ -74,9 +76,9 @@ def moments(x, f, cell, cells, bary, points, mom):
 
 
 @njit(cache=True, inline="always")
-def _adjugate(C, adj):
+def _adjugate(C, adj, D):
     """adj = the adjugate of the symmetric d x d matrix C (d = 2, 3); returns det C."""
-    d = C.shape[0]
+    d = len(D)
     if d == 2:
         adj[0, 0] = C[1, 1]
         adj[0, 1] = -C[0, 1]
@@ -92,9 +94,9 @@ def _adjugate(C, adj):
 
 
 @njit(cache=True)
-def fit(mom, fallback, out, min_det):
+def _fit(mom, fallback, out, min_det, D):
     """Nodal values from moments (see module docstring); fallback where no particle came."""
-    d = out.shape[1]
+    d = len(D)
     s2, f0, f1 = _offsets(d)
     mean = np.empty(d)
     C = np.empty((d, d))
@@ -119,7 +121,7 @@ def fit(mom, fallback, out, min_det):
                 if b == a:
                     r2 = m[q] / s0 if a == 0 else r2 + m[q] / s0
                 q += 1
-        det = _adjugate(C, adj)
+        det = _adjugate(C, adj, D)
         tol = min_det
         for a in range(d):
             tol *= r2                  # min_det r2^d: det scales as length^(2d)
@@ -139,6 +141,16 @@ def fit(mom, fallback, out, min_det):
                     g += adj[b, e] * cf[e]
                 o -= (g / det) * mean[b]
             out[i, a] = o
+
+
+def moments(x, f, cell, cells, bary, points, mom):
+    """Add each particle's weighted moments (x, f (n, d)) to the node of its sub-element."""
+    _moments(x, f, cell, cells, bary, points, mom, DIM[x.shape[1]])
+
+
+def fit(mom, fallback, out, min_det):
+    """Nodal values out (nl, d) from moments (nl, nmom(d)); fallback where no particle came."""
+    _fit(mom, fallback, out, min_det, DIM[out.shape[1]])
 
 
 def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=1e-3):

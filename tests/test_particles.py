@@ -439,7 +439,7 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
     A = np.stack([np.sin(3 * m.points[:, 0]), m.points[:, 1]], 1)
     kind = np.where(m.edge_bnd >= 0, np.where(m.points[m.cells][:, :, 0].mean(1)[:, None] > 0.5, OPEN, WALL), -1)
     res = []
-    for kernel in (P._advect_tri, P._advect):
+    for kernel in (P._advect_tri, lambda *a: P._advect(*a, P.DIM[2])):
         parts = P.initial_particles(m, 2, V)
         P.substeps(parts.x, parts.cell, V, 0.3, 0.25, 50, m.points, m.cells, m.bary, m.h,
                    parts.nsub, parts.dts)
