@@ -149,7 +149,9 @@ def _dim(a):
 
 
 # Helpers on one point: xp (d,) its coordinates, lam (d + 1,) its barycentric coordinates in a
-# cell.  Sums are accumulated in the order of the vertices, starting from the first term.
+# cell.  Sums are accumulated in the order of the vertices, starting from the first term (the
+# 2D arithmetic of the unrolled kernels, bit for bit).  Not inline="always": numba's IR inlining
+# of array arguments costs reference counting in the hot loops (2x slower); LLVM inlines them.
 
 @njit(cache=True)
 def _lam(bary, c, xp, lam, D):
@@ -387,10 +389,11 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
 def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
     """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
 
-    Triangles use _advect_tri, the same steps unrolled for three vertices: with fastmath the
-    compiler contracts the unrolled and the looped arithmetic into FMAs differently, so the
-    generic kernel moves 2D particles by a few ulps differently (about as fast, see
-    jobs/bench_streamlines.py); the unrolled one keeps the 2D results of before 3D support.
+    Triangles use _advect_tri, the same steps unrolled for three vertices with the point and
+    its coordinates in registers: in 2D the generic _advect does 15 million sub-steps/s against
+    22 for _advect_tri (jobs/bench_streamlines.py, one core), and with fastmath the compiler
+    contracts the two into FMAs differently (a few ulps per step).  Every other kernel is
+    generic.
     """
     if x.shape[1] == 2:
         return _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
