@@ -390,10 +390,10 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
     """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
 
     Triangles use _advect_tri, the same steps unrolled for three vertices with the point and
-    its coordinates in registers: in 2D the generic _advect does 15 million sub-steps/s against
-    22 for _advect_tri (jobs/bench_streamlines.py, one core), and with fastmath the compiler
-    contracts the two into FMAs differently (a few ulps per step).  Every other kernel is
-    generic.
+    its coordinates in registers: in 2D the generic _advect is about 30 % slower (24 against
+    33 million sub-steps/s, jobs/bench_streamlines.py, one core), and with fastmath the
+    compiler contracts the two into FMAs differently (a few ulps per step).  Every other kernel
+    is generic.
     """
     if x.shape[1] == 2:
         return _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
