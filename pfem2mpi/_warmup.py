@@ -1,10 +1,13 @@
-"""Call every numba kernel once on a two-triangle mesh so that it is compiled (or loaded from
-numba's on-disk cache) before any timing starts."""
+"""Call every numba kernel once on a two-triangle mesh (dim = 3: one tetrahedron) so that it is
+compiled (or loaded from numba's on-disk cache) before any timing starts.  The kernels are
+compiled per dimension (particles.DIM): a 3D run calls run(dim=3)."""
 import numpy as np
 from mpi4py import MPI
 
 
-def run():
+def run(dim=2):
+    if dim == 3:
+        return _run3()
     from . import particles as P
     from .mesh import GlobalMesh, Mesh, geometry, split
     from .projection import NMOM, fit, moments
@@ -31,3 +34,35 @@ def run():
     nodes = np.arange(4)
     P.backtrack(nodes, np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, m.points, m.cells, m.bary,
                 m.nbr, kind, np.ones(4), np.zeros((4, 2)))
+
+
+def _run3():
+    """The kernels on one tetrahedron (all faces walls but face 0, open)."""
+    from types import SimpleNamespace
+
+    from . import particles as P
+    from .projection import fit, moments, nmom
+    from .simplex import cell_geometry
+
+    points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    cells = np.array([[0, 1, 2, 3]])
+    _, bary, _, h = cell_geometry(points, cells)
+    nbr = np.full((1, 4), -1, dtype=np.int64)
+    kind = np.array([[1, 0, 0, 0]], dtype=np.int64)
+    m = SimpleNamespace(points=points, cells=cells, bary=bary, h=h, nbr=nbr, n_own_cells=1,
+                        n_cells=1, cell_gid=np.zeros(1, dtype=np.int64))
+    V = np.ones((4, 3))
+    parts = P.initial_particles(m, 2, V)
+    P.substeps(parts.x, parts.cell, V, 0.1, 0.25, 10, points, cells, bary, h, parts.nsub, parts.dts)
+    P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, V, points,
+             cells, bary, nbr, kind, 1)
+    out = np.empty_like(parts.v)
+    P.interpolate(V, parts.x, parts.cell, cells, bary, out)
+    P.subelement(parts.x, parts.cell, bary)
+    parts.keep(np.ones(len(parts), dtype=bool))
+    P.audit(parts.x, parts.cell, bary, 1, 1e-9)
+    mom = np.zeros((4, nmom(3)))
+    moments(parts.x, parts.v - out, parts.cell, cells, bary, points, mom)
+    fit(mom, V, np.empty_like(V), 1e-3)
+    P.backtrack(np.arange(4), np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, points, cells,
+                bary, nbr, kind, np.ones(4), np.zeros((4, 3)))

@@ -452,3 +452,11 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
     assert np.array_equal(p1.status, p2.status) and np.array_equal(p1.cell, p2.cell)
     assert (p1.status == P.OUTFLOW).sum() > 0 and (p1.status == P.DONE).sum() > 0
     assert np.abs(p1.x - p2.x).max() < 1e-13 and np.abs(p1.v - p2.v).max() < 1e-13
+
+
+def test_warmup_3d():
+    """run(dim=3) compiles the kernels for D = DIM[3] (a 3-tuple: the last argument's type)."""
+    from pfem2mpi._warmup import run
+    run(dim=3)
+    for k in (P._advect, P._substeps, P._interpolate, P._backtrack, P._audit, P._subelement):
+        assert 3 in [sig[-1].count for sig in k.signatures], k
