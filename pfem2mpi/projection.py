@@ -153,14 +153,22 @@ def fit(mom, fallback, out, min_det):
     _fit(mom, fallback, out, min_det, DIM[out.shape[1]])
 
 
-def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=1e-3):
+# the linear fit's conditioning threshold det(C) / r2^d, by dimension: a well spread cloud gives
+# about 1/4 in 2D and 1/27 in 3D, so the 3D threshold is the 2D one scaled by (1/27) / (1/4)
+MIN_DET = {2: 1e-3, 3: 1.5e-4}
+
+
+def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=None):
     """Project particle `values` (n, d) to the local nodes; returns (nodal (nl, d), empty), with
     `empty` the owned nodes that no particle reached (they hold `fallback` (nl, d)).
+    min_det: the conditioning threshold of the linear fit (default MIN_DET[d]).
 
     mom_vec: a ghosted PETSc vector of block size nmom(d) over the nodes (reused between calls).
     """
     d = mesh.points.shape[1]
     nm = nmom(d)
+    if min_det is None:
+        min_det = MIN_DET[d]
     with mom_vec.localForm() as lf:
         mom = lf.array.reshape(-1, nm)
         mom[:] = 0.0

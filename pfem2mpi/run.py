@@ -16,15 +16,15 @@ from .probes import PressureProbes
 from .solver import Solver
 
 
-def warmup(comm):
-    """Compile (or load from numba's cache) every kernel, rank 0 first so that ranks never race
-    on writing the cache; keeps compilation out of the timings."""
+def warmup(comm, dim=2):
+    """Compile (or load from numba's cache) every kernel of dimension dim, rank 0 first so that
+    ranks never race on writing the cache; keeps compilation out of the timings."""
     from . import _warmup
     if comm.rank == 0:
-        _warmup.run()
+        _warmup.run(dim)
     comm.Barrier()
     if comm.rank != 0:
-        _warmup.run()
+        _warmup.run(dim)
     comm.Barrier()
 
 
@@ -94,6 +94,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     warmup(comm)
     # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
     mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None)
+    if mesh.dim == 3:
+        warmup(comm, 3)
     solver = Solver(mesh, case)
     try:
         summary = march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,

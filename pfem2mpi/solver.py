@@ -68,7 +68,7 @@ from .boundary import require_finite, setup as setup_bc
 from .expr import evaluate_at
 from .migration import Migrator
 from .parallel import RunError, ghost_vec, update_ghosts
-from .projection import NMOM, project
+from .projection import nmom, project
 from .simplex import point_str
 
 STAGES = ["I_acceleration", "II_streamlines", "II_migration", "III_projection", "IV_viscous",
@@ -279,7 +279,7 @@ class Solver:
         self.fix_v = self.ops.K.createVecRight()
         self.fix_p = self.ops.C.createVecLeft()
         self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
-                             mesh.ghost_nodes.astype(PETSc.IntType), NMOM)
+                             mesh.ghost_nodes.astype(PETSc.IntType), nmom(d))
         self.ml2 = np.repeat(self.ops.ml, d)
         vn = self.bc.vel_nodes
         self.vdof_own = np.concatenate([d * vn[vn < mesh.n_own_nodes] + a for a in range(d)])

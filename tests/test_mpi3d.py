@@ -4,7 +4,7 @@
   fields to round-off (1e-10 relative; measured ~1e-14), and the same particle balance;
 - a restart 2 -> 1 and 1 -> 2 continues the uninterrupted run (same particles bitwise, forces
   to 1e-10);
-- at a large step (max CFL about 15) on 3 ranks particles cross more than one rank in a step
+- at a large step (max CFL about 38) on 3 ranks particles cross more than one rank in a step
   and all arrive (the balance is exact, migration takes more than two rounds);
 - the XDMF output is a Tetrahedron mesh that meshio reads back.
 """
@@ -91,13 +91,16 @@ def test_3d_restart_across_rank_counts(runs, src, dst):
 
 @pytest.mark.mpi
 def test_3d_particles_cross_several_ranks_in_one_step(tmp_path):
-    d = run(3, tmp_path / "fast", "--steps", "3", "--set", "time.dt=0.4", "--set", "time.max_cfl=100")
+    # the channel flow everywhere from the start and dt 3: paths of up to 1.35 on a 2.5 long
+    # channel cut in three, max CFL about 38
+    d = run(3, tmp_path / "fast", "--steps", "2", "--set", "time.dt=3.0", "--set", "time.max_cfl=100",
+            "--set", "initial.velocity=['16*0.45*y*z*(0.41-y)*(0.41-z)/0.41**4', '0', '0']")
     s = json.loads((d / "summary.json").read_text())
     b = s["particle_balance"]
-    assert s["cfl_max"] > 10
+    assert s["cfl_max"] > 20
     assert b["seeded"] - b["outflow"] - b["deleted"] == b["alive"]
-    assert s["migration"]["rounds"] > 3 * 2            # more than two rounds in some step
-    assert s["migration"]["sent"] > 0
+    assert s["migration"]["rounds"] > 2 * 2            # one step needed a second hop (measured 6)
+    assert s["migration"]["sent"] > 10000
 
 
 def test_3d_xdmf_reads_with_meshio(runs):

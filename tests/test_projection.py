@@ -117,9 +117,9 @@ def cube():
     return cube_mesh(3)
 
 
-def run3(m, x, values, cell, fallback, linear=True):
+def run3(m, x, values, cell, fallback, linear=True, min_det=None):
     mom = ghost_vec(MPI.COMM_SELF, m.n_own_nodes, m.n_nodes, np.empty(0, dtype=np.int32), nmom(3))
-    return project(m, x, values, cell, mom, fallback, linear=linear)
+    return project(m, x, values, cell, mom, fallback, linear=linear, min_det=min_det)
 
 
 def test_moment_counts():
@@ -131,12 +131,13 @@ def test_moment_counts():
 def test_linear_field_is_projected_exactly_3d(cube):
     """Four particles per sub-element: exact at the interior nodes and on the faces of the cube.
     On its edges and corners the shadow region is a wedge / an octant and the centred second
-    moments are too flat for det C > min_det r2^3 (det C / r2^3 about 6e-4 < 1e-3): there the
-    fit falls back to the weighted mean sum w f / sum w, w = lambda_node(x_p)."""
+    moments are flat: with the 2D threshold (det C > 1e-3 r2^3; det C / r2^3 about 6e-4 there)
+    the fit falls back to the weighted mean sum w f / sum w, w = lambda_node(x_p); with the 3D
+    default (projection.MIN_DET[3] = 1.5e-4) they are fitted exactly too."""
     m = cube
     parts = P.initial_particles(m, 4, np.zeros((len(m.points), 3)))
     f = linear3(parts.x)
-    out, empty = run3(m, parts.x, f, parts.cell, np.full((len(m.points), 3), np.nan))
+    out, empty = run3(m, parts.x, f, parts.cell, np.full((len(m.points), 3), np.nan), min_det=1e-3)
     assert len(empty) == 0 and out.shape == (64, 3)
     on = ((m.points == 0) | (m.points == 1)).sum(axis=1)       # boundary planes through a node
     full = on <= 1
@@ -148,9 +149,14 @@ def test_linear_field_is_projected_exactly_3d(cube):
     mean = np.stack([np.bincount(node, w * f[:, a], minlength=64) for a in range(3)], 1) / \
         np.bincount(node, w, minlength=64)[:, None]
     assert np.abs(out[~full] - mean[~full]).max() < 1e-12
-    # with a tolerance below that ratio, the edges and corners are fitted exactly too
-    mom = ghost_vec(MPI.COMM_SELF, m.n_own_nodes, m.n_nodes, np.empty(0, dtype=np.int32), nmom(3))
-    out, _ = project(m, parts.x, f, parts.cell, mom, np.zeros((64, 3)), min_det=1e-5)
+    # with the 3D default the edges are fitted exactly too; the 8 corners (an octant's shadow
+    # region, det C / r2^3 below 1.5e-4) keep the weighted mean
+    out, _ = run3(m, parts.x, f, parts.cell, np.zeros((64, 3)))
+    exact = np.abs(out - linear3(m.points)).max(axis=1) < 1e-10
+    assert exact[on <= 2].all() and (on == 3).sum() == 8 and exact[on == 3].sum() == 0
+    assert np.abs(out[~exact] - mean[~exact]).max() < 1e-12
+    # and with min_det 1e-5 every node
+    out, _ = run3(m, parts.x, f, parts.cell, np.zeros((64, 3)), min_det=1e-5)
     assert np.abs(out - linear3(m.points)).max() < 1e-10
 
 
