@@ -1,10 +1,11 @@
 """3D validation: DFG 3D-1Z on a sequence of meshes, and the lid-driven cube's centre lines.
 
-    .venv/bin/python jobs/validate_3d.py dfg [--sizes 0.05 0.04 ...] [--ranks 2] [--set ...]
+    .venv/bin/python jobs/validate_3d.py dfg [--meshes size=0.05,cylinder_size=0.01,wake_size=0.025 ...]
+                                            [--ranks 2] [--set ...]
     .venv/bin/python jobs/validate_3d.py cavity [--ranks 2] [--set ...]
 
-dfg: runs cases/dfg_3d1z.toml once per mesh (`--sizes` scales the case's three mesh sizes by the
-factor given relative to the case's `size`), and prints the table of the README (cells, nodes,
+dfg: runs cases/dfg_3d1z.toml once per mesh (`--meshes`: the dfg3d generator's parameters, the
+case's by default), and prints the table of the README (cells, nodes,
 particles, dt, max CFL, c_D, c_L, Delta p against Schafer & Turek's intervals and Braack &
 Richter's values, wall time, peak memory per rank); results/dfg3d/table.md.
 cavity: runs cases/cavity3d_re100.toml, plots u(0.5, y, 0.5) and v(x, 0.5, 0.5) (docs/cavity3d.png,
@@ -39,13 +40,13 @@ def dfg(a):
     case_path = os.path.join(ROOT, "cases", "dfg_3d1z.toml")
     params = load_case(case_path)["mesh"]["params"]
     iv, rf = REF["intervals_schafer_turek_1996"], REF["reference_braack_richter_2006"]
-    lines = ["| size | cells | nodes | particles | dt | max CFL | c_D | c_L | Delta p | wall s | peak MB per rank |",
+    lines = ["| mesh sizes (far, cylinder, wake) | cells | nodes | particles | dt | max CFL | c_D | c_L | Delta p | wall s | peak MB per rank |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for size in a.sizes or [params["size"]]:
-        f = size / params["size"]
-        p = {k: v * f if k.endswith("size") else v for k, v in params.items()}
+    for spec in a.meshes or [",".join(f"{k}={v}" for k, v in params.items())]:
+        p = dict(params, **{k: float(v) for k, v in (kv.split("=") for kv in spec.split(","))})
         sets = [f"mesh.params={{{', '.join(f'{k} = {v!r}' for k, v in p.items())}}}"] + a.set
-        s = run(case_path, os.path.join(a.out, f"size_{size:g}"), a.ranks, sets)
+        tag = "_".join(f"{p[k]:g}" for k in ("size", "cylinder_size", "wake_size"))
+        s = run(case_path, os.path.join(a.out, f"mesh_{tag}"), a.ranks, sets)
         st = s["forces"]["cylinder"]
         cd, cl, dp = st["cd_mean"], st["cl_mean"], s["delta_p"]["mean"]
 
@@ -53,7 +54,7 @@ def dfg(a):
             lo, hi = iv[key]
             mark = "" if lo <= v <= hi else " x"
             return f"{v:.4f} ({100 * (v - rf[ref_key]) / rf[ref_key]:+.2f}%){mark}"
-        lines.append(f"| {size:g} | {s['cells']} | {s['nodes']} | {s['particles']} | {s['dt']:g} | "
+        lines.append(f"| {p['size']:g}, {p['cylinder_size']:g}, {p['wake_size']:g} | {s['cells']} | {s['nodes']} | {s['particles']} | {s['dt']:g} | "
                      f"{s['cfl_max']:.2f} | {cell(cd, 'c_D', 'c_D')} | {cell(cl, 'c_L', 'c_L')} | "
                      f"{cell(dp, 'delta_p', 'delta_p')} | {s['wall_time']:.0f} | "
                      f"{' / '.join(f'{m:.0f}' for m in s['peak_rss_mb'])} |")
@@ -93,7 +94,7 @@ def cavity(a):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("what", choices=["dfg", "cavity"])
-    ap.add_argument("--sizes", type=float, nargs="*")
+    ap.add_argument("--meshes", nargs="*", help="dfg3d parameters per mesh, e.g. size=0.05,cylinder_size=0.01")
     ap.add_argument("--ranks", type=int, default=2)
     ap.add_argument("--out")
     ap.add_argument("--set", action="append", default=[])
