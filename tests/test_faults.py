@@ -40,6 +40,19 @@ def msh(centre, names=True):
             "5 2 2 2 1 1 2 5\n6 2 2 2 1 2 3 5\n7 2 2 2 1 3 4 5\n8 2 2 2 1 4 1 5\n$EndElements\n")
 
 
+def msh3d(apex):
+    """Two tetrahedra sharing the face (0,0,0)-(1,0,0)-(0,1,0), the second with the given apex
+    (below the face: a valid mesh; above it: folded), every outer face 'walls' (gmsh 2.2)."""
+    ax, ay, az = apex
+    tris = [(1, 2, 4), (2, 3, 4), (3, 1, 4), (1, 2, 5), (2, 3, 5), (3, 1, 5)]
+    els = [f"{k + 1} 2 2 1 1 {a} {b} {c}" for k, (a, b, c) in enumerate(tris)]
+    els += ["7 4 2 2 1 1 2 3 4", "8 4 2 2 1 1 3 2 5"]
+    return ("$MeshFormat\n2.2 0 8\n$EndMeshFormat\n"
+            '$PhysicalNames\n2\n2 1 "walls"\n3 2 "fluid"\n$EndPhysicalNames\n'
+            f"$Nodes\n5\n1 0 0 0\n2 1 0 0\n3 0 1 0\n4 0.2 0.2 1\n5 {ax} {ay} {az}\n$EndNodes\n"
+            f"$Elements\n{len(els)}\n" + "\n".join(els) + "\n$EndElements\n")
+
+
 def edit(text, old, new):
     assert old in text, old
     return text.replace(old, new)
@@ -83,6 +96,17 @@ BAD = {
         "boundary.lid.velocity[1] = '1/(t - 0.02)' is not finite at (x, y) = ("),
     "non-finite initial value": (CAVITY + "\n[initial]\nvelocity = ['log(x - x)', 0]\n", None, [],
                                  "initial.velocity[0] = 'log(x - x)' is not finite at (x, y) = ("),
+    "two velocity components on a 3D mesh": (SQUARE, msh3d((0.3, 0.3, -1.0)), [],
+                                             "boundary.walls.velocity has 2 components but the "
+                                             "mesh"),
+    "inverted tetrahedron": (edit(SQUARE, "velocity = [0.0, 0.0]", "velocity = [0, 0, 0]"),
+                             msh3d((0.3, 0.3, 0.5)), [], "inverted (folded) tetrahedron"),
+    "degenerate tetrahedron": (edit(SQUARE, "velocity = [0.0, 0.0]", "velocity = [0, 0, 0]"),
+                               msh3d((0.3, 0.3, 0.0)), [], "degenerate (zero-volume) tetrahedron"),
+    "pressure point outside a 3D mesh": (
+        edit(SQUARE, "velocity = [0.0, 0.0]", "velocity = [0, 0, 0]")
+        + "[forces]\npressure_points = [[0.1, 0.1, 0.1], [5.0, 0.1, 0.1]]\n",
+        msh3d((0.3, 0.3, -1.0)), [], "forces.pressure_points[1] = (5, 0.1, 0.1) lies outside the mesh"),
     "oversized mesh": (CAVITY, None, ["--set", "mesh.params.size=1e-5",
                                       "--set", "mesh.params.wall_size=1e-5"],
                        "triangles, more than mesh.max_cells = 5000000: check the sizes"),
