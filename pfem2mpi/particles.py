@@ -247,11 +247,7 @@ def _clamp(points, cells, c, lam, xp, D):
         s = lam[k] if k == 0 else s + lam[k]
     for k in range(len(D) + 1):
         lam[k] = lam[k] / s
-    for a in range(len(D)):
-        t = lam[0] * points[cells[c, 0], a]
-        for k in range(1, len(D) + 1):
-            t += lam[k] * points[cells[c, k], a]
-        xp[a] = t
+    _interp(points, cells, c, lam, xp, D)
 
 
 @njit(cache=True)
