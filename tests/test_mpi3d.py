@@ -6,7 +6,8 @@
   to 1e-10);
 - at a large step (max CFL about 38) on 3 ranks particles cross more than one rank in a step
   and all arrive (the balance is exact, migration takes more than two rounds);
-- the XDMF output is a Tetrahedron mesh that meshio reads back.
+- the XDMF output is a Tetrahedron mesh that meshio reads back;
+- SIGTERM on one rank of a 3D run stops it after the step with a checkpoint that restarts.
 """
 import json
 import os
@@ -25,9 +26,9 @@ COARSE = ["--set", "mesh.params={size = 0.1, cylinder_size = 0.04, wake_size = 0
 N = 5
 
 
-def run(n, out, *args):
-    r = mpirun(n, [CASE, "--out", str(out)] + COARSE + list(args), timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
+def run(n, out, *args, env=None, rc=0):
+    r = mpirun(n, [CASE, "--out", str(out)] + COARSE + list(args), timeout=600, env=env)
+    assert r.returncode == rc, r.stderr[-3000:]
     return out
 
 
@@ -114,3 +115,17 @@ def test_3d_xdmf_reads_with_meshio(runs):
     assert np.array_equal(cells[0].data, F["cells"])
     assert pd["velocity"].shape == (len(points), 3) and pd["vorticity"].shape == (len(points), 3)
     assert np.allclose(pd["velocity"], F["velocity"])
+
+
+@pytest.mark.mpi
+def test_3d_sigterm_writes_a_checkpoint_that_restarts(runs, tmp_path):
+    _, out = runs
+    d = run(2, tmp_path / "term", "--steps", "50", env={"PFEM2MPI_TEST_HOOK": "signal:3:1"},
+            rc=128 + 15)
+    s = json.loads((d / "summary.json").read_text())
+    assert s["stopped"] == "signal SIGTERM" and s["steps"] == 3
+    run(2, d, "--restart", "latest", "--steps", "2")
+    fa, _, _, _ = load(out[2])
+    fb, _, _, _ = load(d)
+    assert np.array_equal(fb["step"], np.arange(1, 6))
+    assert np.abs(fa["fx"][:5] - fb["fx"]).max() <= 1e-10 * np.abs(fa["fx"]).max()
