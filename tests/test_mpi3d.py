@@ -129,3 +129,15 @@ def test_3d_sigterm_writes_a_checkpoint_that_restarts(runs, tmp_path):
     fb, _, _, _ = load(d)
     assert np.array_equal(fb["step"], np.arange(1, 6))
     assert np.abs(fa["fx"][:5] - fb["fx"]).max() <= 1e-10 * np.abs(fa["fx"]).max()
+
+
+def test_check_describes_a_3d_case(tmp_path):
+    r = mpirun(1, ["check", CASE, "--ranks", "3"] + COARSE[:2], timeout=300,
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = r.stdout
+    cells = int(__import__("re").search(r"(\d+) tetrahedra, cell size h = \(6 volume\)\^\(1/3\)", out).group(1))
+    assert cells > 3000
+    assert f"particles: {4 * cells * 2} at the start" in out
+    assert "cylinder" in out and " faces " in out and "cut faces" in out
+    assert "partition for 3 ranks" in out
