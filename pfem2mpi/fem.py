@@ -193,7 +193,6 @@ def constant_solver(comm, A, prefix, dim):
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
-    ksp.setInitialGuessNonzero(False)
     ksp.setFromOptions()
     ksp.setUp()
     return ksp

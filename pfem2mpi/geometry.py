@@ -244,11 +244,6 @@ def estimate_cells(size_factor=1.0, target=None, dim=2):
     return n * F ** dim, False
 
 
-def estimate_triangles(size_factor=1.0, target=2000):
-    """estimate_cells in 2D (the name before 3D)."""
-    return estimate_cells(size_factor, target, dim=2)
-
-
 def generate_mesh(max_cells, what, size_factor=1.0, dim=None):
     """Mesh the current model in `dim` dimensions (None: the model's dimension, 2 or 3),
     refusing (TooLarge) one estimated above max_cells cells (triangles, tetrahedra); says so
@@ -269,11 +264,6 @@ def generate_mesh(max_cells, what, size_factor=1.0, dim=None):
     gmsh.model.mesh.generate(dim)
     if estimate > LARGE[dim]:
         print(f"pfem2mpi: gmsh made the mesh in {time.perf_counter() - t0:.1f} s", flush=True)
-
-
-def generate_2d(max_cells, what, size_factor=1.0):
-    """generate_mesh in 2D (the name before 3D)."""
-    generate_mesh(max_cells, what, size_factor, dim=2)
 
 
 # cells announced before meshing: about 5 s of gmsh on one core

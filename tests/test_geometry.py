@@ -402,7 +402,7 @@ def test_unknown_param_3d(kind, keys, tmp_path):
 @pytest.mark.parametrize("size", [0.1, 0.002])
 def test_generate_mesh_takes_the_model_dimension(tmp_path, size):
     """generate_mesh(dim=None) meshes a 3D model (a .geo box) in 3D, and refuses it by its
-    tetrahedra; generate_2d (mesh.read_gmsh's name for it) stays 2D."""
+    tetrahedra; with dim=2 it meshes the same model in 2D."""
     path = tmp_path / "box.geo"
     path.write_text('SetFactory("OpenCASCADE");\nBox(1) = {0, 0, 0, 1, 1, 1};\n'
                     f"Mesh.MeshSizeMin = {size}; Mesh.MeshSizeMax = {size};\n")
@@ -415,7 +415,7 @@ def test_generate_mesh_takes_the_model_dimension(tmp_path, size):
             n = len(gmsh.model.mesh.getElements(3)[1][0])
             assert 4000 < n < 8000          # about 6 / 0.1^3
             gmsh.model.mesh.clear()
-            geometry.generate_2d(10_000_000, "box.geo")
+            geometry.generate_mesh(10_000_000, "box.geo", dim=2)
             assert len(gmsh.model.mesh.getElements(3)[0]) == 0
             assert len(gmsh.model.mesh.getElements(2)[0]) > 0
         else:                               # about 6 / 0.002^3 = 7.5e8
