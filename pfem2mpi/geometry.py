@@ -39,6 +39,8 @@ def _params(kind, params, **defaults):
     for key, value in params.items():
         if key.endswith("size") and value is not None and not value > 0:
             raise ValueError(f"{kind}: parameter {key!r} must be > 0, got {value!r}")
+        if key.endswith("band") and not (isinstance(value, (int, float)) and value >= 0):
+            raise ValueError(f"{kind}: parameter {key!r} must be >= 0, got {value!r}")
     return p
 
 
@@ -435,15 +437,15 @@ def dfg3d(params, path, max_cells=None):
 
     Names (surfaces): "inlet" (x=0), "outlet" (x=2.5), "walls" (y=0, y=0.41, z=0, z=0.41),
     "cylinder" (its lateral surface); the volume is "fluid".
-    Params: size (far field, 0.05), cylinder_size (size/2.5),
+    Params: size (far field, 0.05), cylinder_size (size/2.5), cylinder_band (0.05),
     wake_size (box x in [0.4,1.3], y in [0.1,0.3], all z; size/2).
-    The size is cylinder_size up to distance 0.05 from the cylinder, growing to size at
-    distance 0.2; wake_size grows to size within 0.1 of the box.
+    The size is cylinder_size up to distance cylinder_band from the cylinder, growing to size
+    at distance cylinder_band + 0.15; wake_size grows to size within 0.1 of the box.
     Defaults give 9,472 nodes / 47,897 tetrahedra (3 s of gmsh on one core); the count goes as
     size^-3 (all sizes scaled together): size 0.07: 18,220 tetrahedra (1 s); 0.04: 90,835
     (5 s); 0.025: 362,957 (25 s); 0.02: 701,594 (1 min); 0.015: 1,644,563 (3 min, 1 GB).
     """
-    p = _params("dfg3d", params, size=0.05, cylinder_size=None, wake_size=None)
+    p = _params("dfg3d", params, size=0.05, cylinder_size=None, wake_size=None, cylinder_band=0.05)
     size = p["size"]
     cylinder_size = p["cylinder_size"] or size / 2.5
     wake_size = p["wake_size"] or size / 2
@@ -459,7 +461,9 @@ def dfg3d(params, path, max_cells=None):
                   + _planar_faces(2, 0.0) + _planar_faces(2, H)}
         named = {t for tags in groups.values() for t in tags}
         groups["cylinder"] = [t for _, t in gmsh.model.getEntities(2) if t not in named]
-        fields = [_distance_threshold(groups["cylinder"], cylinder_size, size, 0.05, 0.2, dim=2),
+        band = p["cylinder_band"]
+        fields = [_distance_threshold(groups["cylinder"], cylinder_size, size, band, band + 0.15,
+                                      dim=2),
                   _box(0.4, 1.3, 0.1, 0.3, wake_size, size, 0.1, zmin=0.0, zmax=H)]
         _mesh_and_write(volume[1], groups, fields, path, max_cells, dim=3)
 
