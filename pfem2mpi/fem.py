@@ -46,6 +46,14 @@ def element_viscous(vol, grad, mu):
     return (mu * vol)[:, None, None] * k.reshape(nc, n * d, n * d)
 
 
+def element_vector_mass(vol, n, d):
+    """The consistent mass of each of the d velocity components, (n d) x (n d) (interleaved)."""
+    md = np.zeros((len(vol), n * d, n * d))
+    for a in range(d):
+        md[:, a::d, a::d] = element_mass(vol, n)
+    return md
+
+
 def element_gradient(vol, grad):
     """G: ((i,a), j) = int N_i dN_j/dx_a = |K|/n dN_j/dx_a   ((n d) x n; G p is the nodal force of
     grad p)."""
@@ -82,23 +90,47 @@ def local_dofs(cells, bs):
     return (cells[:, :, None] * bs + np.arange(bs)).reshape(len(cells), -1)
 
 
-class Triplets:
-    """The owned-row entries of an assembled operator, in local row / local column dof numbers."""
+# Cells per block of element matrices.  Assembling all local cells at once held (cells x (n d)^2)
+# element values plus their int64 row and column indices several times over: in 3D (144 values
+# per tetrahedron of the viscous system, about 23 tetrahedra per node) that was most of a run's
+# peak memory (about 90 KB per node).  In blocks, only one block's triplets are alive.
+ASSEMBLY_CHUNK = 16_384
 
-    def __init__(self, mesh, emat, rbs, cbs):
-        r = local_dofs(mesh.cells, rbs)
-        c = local_dofs(mesh.cells, cbs)
+
+def assemble(mesh, element, rbs, cbs, chunk=ASSEMBLY_CHUNK):
+    """The owned rows of the operator whose element matrices `element(sl)` gives for the cells
+    mesh.cells[sl] ((cells, (d + 1) rbs, (d + 1) cbs) arrays), summed block by block of `chunk`
+    cells.  Returns an Assembled (local row dofs x local column dofs)."""
+    nrows, ncols = mesh.n_own_nodes * rbs, len(mesh.points) * cbs
+    blocks = []
+    for lo in range(0, len(mesh.cells), chunk):
+        sl = slice(lo, min(lo + chunk, len(mesh.cells)))
+        emat = element(sl)
+        r = local_dofs(mesh.cells[sl], rbs)
+        c = local_dofs(mesh.cells[sl], cbs)
         R = np.broadcast_to(r[:, :, None], emat.shape).ravel()
         C = np.broadcast_to(c[:, None, :], emat.shape).ravel()
-        keep = R < mesh.n_own_nodes * rbs
-        self.mesh, self.rbs, self.cbs = mesh, rbs, cbs
-        self.rows, self.cols, self.vals = R[keep], C[keep], emat.ravel()[keep]
+        keep = R < nrows
+        # summed within the block (zeros kept: the pattern is every element coupling)
+        b = sp.coo_matrix((emat.ravel()[keep], (R[keep], C[keep])), shape=(nrows, ncols)).tocsr()
+        b.sum_duplicates()
+        blocks.append(b.tocoo())
+        del emat, R, C, keep, b
+    rows = np.concatenate([b.row for b in blocks]) if blocks else np.zeros(0, np.int32)
+    cols = np.concatenate([b.col for b in blocks]) if blocks else np.zeros(0, np.int32)
+    vals = np.concatenate([b.data for b in blocks]) if blocks else np.zeros(0)
+    del blocks
+    csr = sp.csr_matrix((vals, (rows, cols)), shape=(nrows, ncols))
+    csr.sum_duplicates()
+    return Assembled(mesh, csr, rbs, cbs)
 
-    def subset(self, mask):
-        t = object.__new__(Triplets)
-        t.mesh, t.rbs, t.cbs = self.mesh, self.rbs, self.cbs
-        t.rows, t.cols, t.vals = self.rows[mask], self.cols[mask], self.vals[mask]
-        return t
+
+class Assembled:
+    """The owned rows of an assembled operator: a scipy CSR matrix in local row / local column
+    dof numbers (every coupling of the local cells kept, zeros included)."""
+
+    def __init__(self, mesh, csr, rbs, cbs):
+        self.mesh, self.csr, self.rbs, self.cbs = mesh, csr, rbs, cbs
 
     def eliminate(self, fixed_rows, fixed_cols):
         """Split for Dirichlet conditions given as boolean masks over local dofs.
@@ -106,22 +138,29 @@ class Triplets:
         Returns (A, lift): A has the fixed rows and columns removed and 1 on their diagonal;
         lift holds the free-row, fixed-column entries, so that A x = b - lift x_fixed.
         """
-        fr, fc = fixed_rows[self.rows], fixed_cols[self.cols]
-        a = self.subset(~fr & ~fc)
+        coo = self.csr.tocoo()
+        fr, fc = fixed_rows[coo.row], fixed_cols[coo.col]
         n_own = self.mesh.n_own_nodes * self.rbs
         diag = np.flatnonzero(fixed_rows[:n_own])
-        a.rows = np.concatenate([a.rows, diag])
-        a.cols = np.concatenate([a.cols, diag])
-        a.vals = np.concatenate([a.vals, np.ones(len(diag))])
-        return a, self.subset(~fr & fc)
+
+        def part(mask, extra=()):
+            r, c, v = coo.row[mask], coo.col[mask], coo.data[mask]
+            if len(extra):
+                r, c, v = (np.concatenate([r, extra]), np.concatenate([c, extra]),
+                           np.concatenate([v, np.ones(len(extra))]))
+            csr = sp.csr_matrix((v, (r, c)), shape=self.csr.shape)
+            csr.sum_duplicates()
+            return Assembled(self.mesh, csr, self.rbs, self.cbs)
+        return part(~fr & ~fc, diag), part(~fr & fc)
 
     def petsc(self, comm):
         """A preallocated, assembled PETSc AIJ matrix in the global (PETSc) numbering."""
         m = self.mesh
         gcol = (m.node_gid[:, None] * self.cbs + np.arange(self.cbs)).ravel()
         nr, nc = m.n_own_nodes * self.rbs, m.n_own_nodes * self.cbs
-        csr = sp.csr_matrix((self.vals, (self.rows, gcol[self.cols])),
-                            shape=(nr, m.n_nodes * self.cbs))
+        coo = self.csr.tocoo()
+        csr = sp.csr_matrix((coo.data, (coo.row, gcol[coo.col])), shape=(nr, m.n_nodes * self.cbs))
+        del coo
         csr.sum_duplicates()
         csr.sort_indices()
         A = PETSc.Mat().createAIJ(size=((nr, m.n_nodes * self.rbs), (nc, m.n_nodes * self.cbs)),

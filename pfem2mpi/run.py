@@ -314,6 +314,10 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         "forces": stats,
         "reference": case.get("reference", {}),
         "peak_rss_mb": comm.allgather(peak_rss_mb()),
+        # the constant systems: set-up seconds (max over ranks) and this run's iterations per
+        # solve (1 for a factorisation)
+        "solver_setup_seconds": comm.allreduce(c.setup_seconds, op=MPI.MAX),
+        "solver_iterations": {k: v / max(c.solves, 1) for k, v in c.iterations.items()},
     }
     if dp_hist:
         t, dp = np.array(dp_hist).T

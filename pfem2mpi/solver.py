@@ -126,25 +126,29 @@ def build_operators(mesh, bc, case, dt):
     area, grad, d = mesh.area, mesh.grad, mesh.dim
     n = d + 1
     tau = fem.stabilisation_tau(mesh.h, mu / rho, dt)
-    Me = fem.element_mass(area, n)
-    Ke = fem.element_viscous(area, grad, mu)
-    Le = fem.element_laplace(area, grad)
-    Md = np.zeros((len(area), n * d, n * d))        # the mass matrix of each velocity component
-    for a in range(d):
-        Md[:, a::d, a::d] = Me
 
-    T = fem.Triplets
-    K = T(mesh, Ke, d, d).petsc(comm)
-    M = T(mesh, rho * Md, d, d).petsc(comm)
-    G = T(mesh, fem.element_gradient(area, grad), d, 1).petsc(comm)
-    C = T(mesh, fem.element_divergence(area, grad), 1, d).petsc(comm)
-    S = T(mesh, tau[:, None, None] * Le, 1, 1).petsc(comm)
-    S_Pi = T(mesh, fem.element_stab_projection(area, grad, tau), 1, d).petsc(comm)
+    def assembled(element, rbs, cbs):     # element(sl): the element matrices of cells[sl]
+        return fem.assemble(mesh, element, rbs, cbs)
+
+    def vel(sl):                          # rho M + theta_v dt K
+        return (rho * fem.element_vector_mass(area[sl], n, d)
+                + th_v * dt * fem.element_viscous(area[sl], grad[sl], mu))
+
+    def pres(sl):                         # theta_p dt L + S
+        le = fem.element_laplace(area[sl], grad[sl])
+        return th_p * dt * le + tau[sl, None, None] * le
+
+    K = assembled(lambda sl: fem.element_viscous(area[sl], grad[sl], mu), d, d).petsc(comm)
+    M = assembled(lambda sl: rho * fem.element_vector_mass(area[sl], n, d), d, d).petsc(comm)
+    G = assembled(lambda sl: fem.element_gradient(area[sl], grad[sl]), d, 1).petsc(comm)
+    C = assembled(lambda sl: fem.element_divergence(area[sl], grad[sl]), 1, d).petsc(comm)
+    S = assembled(lambda sl: tau[sl, None, None] * fem.element_laplace(area[sl], grad[sl]), 1, 1).petsc(comm)
+    S_Pi = assembled(lambda sl: fem.element_stab_projection(area[sl], grad[sl], tau[sl]), 1, d).petsc(comm)
 
     vfix = bc.vel_dof_mask(len(mesh.points), d)
-    Av, v_lift = T(mesh, rho * Md + th_v * dt * Ke, d, d).eliminate(vfix, vfix)
+    Av, v_lift = assembled(vel, d, d).eliminate(vfix, vfix)
     pfix = bc.p_mask(len(mesh.points))
-    Ap, p_lift = T(mesh, th_p * dt * Le + tau[:, None, None] * Le, 1, 1).eliminate(pfix, pfix)
+    Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
     for k, v in case["solver"]["petsc_options"].items():
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
@@ -205,6 +209,9 @@ class Counters:
     empty_nodes: int = 0
     backtrack_failed: int = 0
     cfl_max: float = 0.0
+    solves: int = 0          # this run's solves of each constant system, and their iterations
+    iterations: dict = field(default_factory=lambda: {"vel_": 0, "p_": 0})
+    setup_seconds: float = 0.0   # assembling the constant matrices and setting up their solvers
 
 
 class Timer:
@@ -247,13 +254,15 @@ class Solver:
         self.bc = setup_bc(mesh, case)
         self.bc_unsteady = self.bc.time_dependent
         self.dt = case["time"]["dt"]
+        t0 = time.perf_counter()
         self.ops = build_operators(mesh, self.bc, case, self.dt)
+        setup_seconds = time.perf_counter() - t0
         self.migrator = Migrator(mesh)
         self.node_cell = np.zeros(len(mesh.points), dtype=np.int64)   # a local cell of each node
         self.node_cell[mesh.cells[::-1].ravel()] = np.repeat(np.arange(len(mesh.cells))[::-1], d + 1)
         self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
         np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
-        self.counters = Counters()
+        self.counters = Counters(setup_seconds=setup_seconds)
         self.timer = Timer(self.counters)
         # work fields
         self.A = Nodal(mesh, d)
@@ -451,6 +460,8 @@ class Solver:
                 r[self.vdof_own] = fixv.own.ravel()[self.vdof_own]
             ops.ksp_v.solve(self.rhs_v, self.dV.vec)
             check_solve(ops.ksp_v, "viscous (vel_)", s.step + 1)
+            self.counters.solves += 1
+            self.counters.iterations["vel_"] += ops.ksp_v.getIterationNumber()
             self.Vt.own[:] = s.V.own + self.dV.own
             self.Vt.update()
 
@@ -477,6 +488,7 @@ class Solver:
                 r[pdofs] = fixp.a[pdofs, 0]
             ops.ksp_p.solve(self.rhs_p, self.dp.vec)
             check_solve(ops.ksp_p, "pressure (p_)", s.step + 1)
+            self.counters.iterations["p_"] += ops.ksp_p.getIterationNumber()
             self.dp.update()
 
     def correction(self, s, VD1):

@@ -85,8 +85,8 @@ def square_mesh(n=6):
 def test_assembled_operators_serial():
     gm = square_mesh()
     m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
-    M = fem.Triplets(m, fem.element_mass(m.area), 1, 1).petsc(MPI.COMM_SELF)
-    L = fem.Triplets(m, fem.element_laplace(m.area, m.grad), 1, 1).petsc(MPI.COMM_SELF)
+    M = fem.assemble(m, lambda sl: fem.element_mass(m.area[sl]), 1, 1).petsc(MPI.COMM_SELF)
+    L = fem.assemble(m, lambda sl: fem.element_laplace(m.area[sl], m.grad[sl]), 1, 1).petsc(MPI.COMM_SELF)
     one = M.createVecRight()
     one.set(1.0)
     r = M.createVecLeft()
@@ -96,10 +96,28 @@ def test_assembled_operators_serial():
     assert np.abs(r.getArray()).max() < 1e-13      # constants in the kernel of L
 
 
+def test_assembly_in_blocks_equals_assembly_at_once():
+    """Block-wise assembly (7 cells a block) gives the matrix of one block, pattern included."""
+    gm = square_mesh(4)
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    d = m.dim
+
+    def visc(sl):
+        return fem.element_viscous(m.area[sl], m.grad[sl], 0.3)
+    whole = fem.assemble(m, visc, d, d, chunk=len(m.cells)).csr
+    blocks = fem.assemble(m, visc, d, d, chunk=7).csr
+    assert len(m.cells) > 20 and whole.nnz == blocks.nnz
+    assert np.array_equal(whole.indptr, blocks.indptr) and np.array_equal(whole.indices, blocks.indices)
+    assert np.abs((whole - blocks).toarray()).max() <= 1e-15 * np.abs(whole.data).max()
+    # every element coupling is in the pattern: (d+1)^2 node pairs per cell, d^2 dofs each
+    pairs = {(a, b) for c in m.cells for a in c for b in c}
+    assert whole.nnz == len(pairs) * d * d
+
+
 def test_elimination_keeps_symmetry_and_lifts():
     gm = square_mesh(3)
     m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
-    t = fem.Triplets(m, fem.element_laplace(m.area, m.grad), 1, 1)
+    t = fem.assemble(m, lambda sl: fem.element_laplace(m.area[sl], m.grad[sl]), 1, 1)
     fixed = m.node_bnd > 0
     A, lift = t.eliminate(fixed, fixed)
     Ad = A.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()

@@ -7,7 +7,8 @@
 - at a large step (max CFL about 38) on 3 ranks particles cross more than one rank in a step
   and all arrive (the balance is exact, migration takes more than two rounds);
 - the XDMF output is a Tetrahedron mesh that meshio reads back;
-- SIGTERM on one rank of a 3D run stops it after the step with a checkpoint that restarts.
+- SIGTERM on one rank of a 3D run stops it after the step with a checkpoint that restarts;
+  so does --max-wall-time.
 """
 import json
 import os
@@ -129,6 +130,21 @@ def test_3d_sigterm_writes_a_checkpoint_that_restarts(runs, tmp_path):
     fb, _, _, _ = load(d)
     assert np.array_equal(fb["step"], np.arange(1, 6))
     assert np.abs(fa["fx"][:5] - fb["fx"]).max() <= 1e-10 * np.abs(fa["fx"]).max()
+
+
+@pytest.mark.mpi
+def test_3d_max_wall_time_writes_a_checkpoint_that_restarts(runs, tmp_path):
+    _, out = runs
+    d = run(2, tmp_path / "wall", "--steps", "50", "--max-wall-time", "00:00:01")
+    s = json.loads((d / "summary.json").read_text())
+    # the budget is gone after the first step (mesh load and warm-up count), so it stops there
+    assert s["stopped"].startswith("--max-wall-time") and s["steps"] == 1
+    assert os.path.exists(ckpt(d, 1))
+    run(2, d, "--restart", "latest", "--steps", "3")
+    fa, _, _, _ = load(out[2])
+    fb, _, _, _ = load(d)
+    assert np.array_equal(fb["step"], np.arange(1, 5))
+    assert np.abs(fa["fx"][:4] - fb["fx"]).max() <= 1e-10 * np.abs(fa["fx"]).max()
 
 
 def test_check_describes_a_3d_case(tmp_path):
