@@ -23,6 +23,7 @@ CHOICES = {   # name -> PETSc options of the system, without the prefix
     "direct": {"ksp_type": "preonly"},     # fem.lu_solver: redundant LU (<= 100k rows) or MUMPS
     "mumps": {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
     "cg_jacobi": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
+    "cg_bjacobi": {"ksp_type": "cg", "pc_type": "bjacobi", "ksp_rtol": 1e-10},   # ILU(0) per rank
     "cg_boomeramg": {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
                      "ksp_rtol": 1e-10},
     "cg_gamg": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10},

@@ -207,19 +207,21 @@ def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
 
 
 # Above these sizes (global rows) the constant system is solved iteratively, with a
-# preconditioner built once per run; below, factorised once (lu_solver).  2D: always direct (the
-# factors of a P1 Laplacian grow like n log n).  3D: the factors fill in like n^(4/3) and more;
-# the thresholds are measured (README, Performance).
-DIRECT_MAX_ROWS = {"vel_": {2: None, 3: 0}, "p_": {2: None, 3: 150_000}}
+# preconditioner built once per run; below, factorised once (lu_solver).  Measured with
+# jobs/bench_solvers.py (README, Performance: "Which solver"), 2 ranks, DFG 3D-1Z pressure:
+# 9.5k rows: LU 1.9 s set-up + 0.004 s a solve, CG + GAMG 1.2 s + 0.011 s (19 iterations);
+# 19.6k: LU 9.0 s + 0.015 s and +150 MB a rank, GAMG 2.5 s + 0.024 s; 47.7k: LU 47 s +
+# 0.057 s and +600 MB a rank, GAMG 6.2 s + 0.059 s (BoomerAMG: 0.30 s a solve).  So in 3D
+# LU pays up to about 15k rows over a run of a few hundred steps, and never in memory.
+DIRECT_MAX_ROWS = {"vel_": {2: None, 3: 0}, "p_": {2: None, 3: 15_000}}
 ITERATIVE = {"vel_": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
-             "p_": {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
-                    "ksp_rtol": 1e-10}}
+             "p_": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10}}
 
 
 def constant_solver(comm, A, prefix, dim):
     """The solver of a constant system: lu_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
     the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
-    hypre's BoomerAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
+    PETSc's smoothed-aggregation GAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
     always win."""
     opts = PETSc.Options()
     limit = DIRECT_MAX_ROWS[prefix][dim]

@@ -217,3 +217,31 @@ def test_pressure_probes_interpolate_a_linear_field_exactly(box_gm, cavity_gm):
         PressureProbes(local_meshes(box_gm, 1)[0], [[0.1, 0.1, 0.1], [2.0, 0.2, 0.1]])
     with pytest.raises(RunError, match=r"has 2 coordinates; the mesh is 3D"):
         PressureProbes(local_meshes(box_gm, 1)[0], [[0.1, 0.1]])
+
+
+def test_3d_pressure_system_above_the_threshold_is_cg_gamg_and_agrees_with_lu(box_gm, monkeypatch):
+    """fem.constant_solver: LU up to DIRECT_MAX_ROWS rows, CG + GAMG above (measured choice);
+    both solve the Dirichlet-lifted Laplacian + stabilisation system to rtol 1e-10."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+    (m,) = local_meshes(box_gm, 1)
+
+    def pres(sl):
+        le = fem.element_laplace(m.area[sl], m.grad[sl])
+        return 0.05 * le + 0.01 * le
+    fixed = m.points[:, 0] > 1 - 1e-12                      # p = 0 at x = 1
+    A, _ = fem.assemble(m, pres, 1, 1).eliminate(fixed, fixed)
+    b = PETSc.Vec().createWithArray(np.where(fixed, 0.0, m.points[:, 1] - 0.1), comm=MPI.COMM_SELF)
+    x = {}
+    for limit in (10 ** 9, 0):
+        monkeypatch.setitem(fem.DIRECT_MAX_ROWS["p_"], 3, limit)
+        ksp = fem.constant_solver(MPI.COMM_SELF, A.petsc(MPI.COMM_SELF), "p_", 3)
+        kind = (ksp.getType(), ksp.getPC().getType())
+        x[kind] = b.duplicate()
+        ksp.solve(b, x[kind])
+        assert ksp.getConvergedReason() > 0
+        ksp.destroy()
+    assert set(x) == {("preonly", "lu"), ("cg", "gamg")}
+    lu, it = x[("preonly", "lu")].getArray(), x[("cg", "gamg")].getArray()
+    assert len(lu) > 200 and np.abs(lu).max() > 1.0
+    assert np.abs(lu - it).max() <= 1e-8 * np.abs(lu).max()
