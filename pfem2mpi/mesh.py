@@ -529,10 +529,13 @@ def dmplex_cells(dm, mesh_cell):
     return np.sort(mesh_cell[~ghost]), np.sort(mesh_cell[ghost])
 
 
-def load_mesh(comm, case, with_dmplex=True, velocity_from=None):
+def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=False):
     """Read (or generate) the case's mesh on rank 0, partition it with METIS, give each rank its
-    Mesh, and hand the same partition to a distributed DMPlex (`mesh.dm`).  `velocity_from`: a
-    checkpoint whose nodal velocity weights the partition (cell_work)."""
+    Mesh, and hand the same partition to a distributed DMPlex, checked against the solver's
+    owned and ghost cells.  The solver works on the plain arrays, so the DMPlex (about 4 KB per
+    owned node in 3D, interpolated with its overlap) is freed after the check unless
+    `keep_dmplex` (then `mesh.dm`, `mesh.dm_cell`).  `velocity_from`: a checkpoint whose nodal
+    velocity weights the partition (cell_work)."""
     from .parallel import check_all
 
     def build():
@@ -564,4 +567,7 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None):
                 np.array_equal(overlap, np.sort(mesh.cell_gid[mesh.n_own_cells:])))
         check_all(comm, same, f"rank {comm.rank}: the DMPlex partition or overlap differs from the "
                               "solver's local mesh")
+        if not keep_dmplex:
+            mesh.dm.destroy()
+            mesh.dm = mesh.dm_cell = None
     return mesh

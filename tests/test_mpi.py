@@ -92,7 +92,7 @@ from pfem2mpi.config import load_case
 from pfem2mpi.mesh import dmplex_cells, load_mesh
 case = load_case(sys.argv[1], ["mesh.params.size=0.04", "mesh.params.cylinder_size=0.01",
                                "mesh.params.wake_size=0.02"])
-m = load_mesh(MPI.COMM_WORLD, case)
+m = load_mesh(MPI.COMM_WORLD, case, keep_dmplex=True)
 owned, overlap = dmplex_cells(m.dm, m.dm_cell)
 ok = np.array_equal(owned, np.sort(m.cell_gid[:m.n_own_cells])) and \\
     np.array_equal(overlap, np.sort(m.cell_gid[m.n_own_cells:]))
