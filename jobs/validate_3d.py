@@ -45,7 +45,7 @@ def dfg(a):
     for spec in a.meshes or [",".join(f"{k}={v}" for k, v in params.items())]:
         p = dict(params, **{k: float(v) for k, v in (kv.split("=") for kv in spec.split(","))})
         sets = [f"mesh.params={{{', '.join(f'{k} = {v!r}' for k, v in p.items())}}}"] + a.set
-        tag = "_".join(f"{p[k]:g}" for k in ("size", "cylinder_size", "wake_size"))
+        tag = "_".join(f"{v:g}" for v in p.values())
         s = run(case_path, os.path.join(a.out, f"mesh_{tag}"), a.ranks, sets)
         st = s["forces"]["cylinder"]
         cd, cl, dp = st["cd_mean"], st["cl_mean"], s["delta_p"]["mean"]
@@ -54,7 +54,10 @@ def dfg(a):
             lo, hi = iv[key]
             mark = "" if lo <= v <= hi else " x"
             return f"{v:.4f} ({100 * (v - rf[ref_key]) / rf[ref_key]:+.2f}%){mark}"
-        lines.append(f"| {p['size']:g}, {p['cylinder_size']:g}, {p['wake_size']:g} | {s['cells']} | {s['nodes']} | {s['particles']} | {s['dt']:g} | "
+        sizes = ", ".join(f"{p[k]:g}" for k in ("size", "cylinder_size", "wake_size"))
+        if "cylinder_band" in p:
+            sizes += f" (band {p['cylinder_band']:g})"
+        lines.append(f"| {sizes} | {s['cells']} | {s['nodes']} | {s['particles']} | {s['dt']:g} | "
                      f"{s['cfl_max']:.2f} | {cell(cd, 'c_D', 'c_D')} | {cell(cl, 'c_L', 'c_L')} | "
                      f"{cell(dp, 'delta_p', 'delta_p')} | {s['wall_time']:.0f} | "
                      f"{' / '.join(f'{m:.0f}' for m in s['peak_rss_mb'])} |")

@@ -1,4 +1,5 @@
 """Small MPI helpers: rank-0 printing, errors raised together on every rank, ghosted vectors."""
+import os
 import sys
 
 import numpy as np
@@ -134,6 +135,15 @@ def fetch(comm, ids, lo, values):
     out = np.empty((len(ids),) + values.shape[1:], dtype=values.dtype)
     out[back["at"]] = back["value"]
     return out
+
+
+def rss_mb():
+    """This process's resident memory now, MB (Linux /proc/self/statm; 0 where it is missing)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except (OSError, ValueError):
+        return 0.0
 
 
 def peak_rss_mb():

@@ -318,6 +318,8 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         # solve (1 for a factorisation)
         "solver_setup_seconds": comm.allreduce(c.setup_seconds, op=MPI.MAX),
         "solver_iterations": {k: v / max(c.solves, 1) for k, v in c.iterations.items()},
+        # resident memory each system's solver added at set-up (LU factor or preconditioner), MB per rank
+        "solver_memory_mb": {k: comm.allgather(v) for k, v in solver.ops.solver_mb.items()},
     }
     if dp_hist:
         t, dp = np.array(dp_hist).T

@@ -67,7 +67,7 @@ from . import fem, particles as P
 from .boundary import require_finite, setup as setup_bc
 from .expr import evaluate_at
 from .migration import Migrator
-from .parallel import RunError, ghost_vec, update_ghosts
+from .parallel import RunError, ghost_vec, rss_mb, update_ghosts
 from .projection import nmom, project
 from .simplex import point_str
 
@@ -108,6 +108,7 @@ class Operators:
     ksp_v: PETSc.KSP
     ksp_p: PETSc.KSP
     ml: np.ndarray        # lumped mass of the owned nodes
+    solver_mb: dict       # resident MB added by setting up ksp_v ("vel_") and ksp_p ("p_")
 
     def destroy(self):
         """Free the solvers and matrices at the end of a run, in order, while MPI is up, rather
@@ -153,13 +154,20 @@ def build_operators(mesh, bc, case, dt):
     for k, v in case["solver"]["petsc_options"].items():
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
             opts.setValue(k.lstrip("-"), v)
-    ksp_v = fem.constant_solver(comm, Av.petsc(comm), "vel_", d)
-    ksp_p = fem.constant_solver(comm, Ap.petsc(comm), "p_", d)
+    mem = {}                          # resident MB each solver's set-up added (factor, AMG)
+    A = Av.petsc(comm)
+    m0 = rss_mb()
+    ksp_v = fem.constant_solver(comm, A, "vel_", d)
+    mem["vel_"] = rss_mb() - m0
+    A = Ap.petsc(comm)
+    m0 = rss_mb()
+    ksp_p = fem.constant_solver(comm, A, "p_", d)
+    mem["p_"] = rss_mb() - m0
 
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
     return Operators(K, G, C, S, S_Pi, M, v_lift.petsc(comm), p_lift.petsc(comm), ksp_v, ksp_p,
-                     ml[:mesh.n_own_nodes].copy())
+                     ml[:mesh.n_own_nodes].copy(), mem)
 
 
 def check_solve(ksp, what, step):

@@ -72,6 +72,36 @@ def test_3d_forces_probes_and_fields_agree_across_rank_counts(runs, n):
     assert sb["migration"]["sent"] > 0
 
 
+def test_3d_summary_reports_the_constant_solvers(runs):
+    _, out = runs
+    s = load(out[2])[3]
+    # the coarse mesh's pressure (about 1.5k rows) is below fem.DIRECT_MAX_ROWS: one LU
+    # application per solve; the viscous system is CG + Jacobi in 3D
+    assert s["solver_iterations"]["p_"] == 1.0
+    assert 3 <= s["solver_iterations"]["vel_"] <= 100
+    assert len(s["solver_memory_mb"]["p_"]) == 2 and min(s["solver_memory_mb"]["vel_"]) >= 0
+    assert s["solver_setup_seconds"] > 0
+
+
+@pytest.mark.mpi
+def test_3d_pressure_by_cg_gamg_agrees_across_rank_counts(runs, tmp_path):
+    """Above fem.DIRECT_MAX_ROWS the 3D pressure goes to CG + GAMG (rtol 1e-10): its aggregates
+    depend on the partition, so 1 and 2 ranks agree to the solver tolerance, not to round-off."""
+    _, out = runs
+    gamg = ["--steps", "4", "--set", "solver.petsc_options={p_ksp_type = \"cg\", p_pc_type = "
+            "\"gamg\", p_ksp_rtol = 1e-10}"]
+    f = {n: read_forces(os.path.join(run(n, tmp_path / f"g{n}", *gamg), "forces_cylinder.csv"))
+         for n in (1, 2)}
+    s = json.loads((tmp_path / "g2" / "summary.json").read_text())
+    assert 5 <= s["solver_iterations"]["p_"] <= 60
+    ref, _, _, _ = load(out[1])                   # the LU run
+    for k in ("fx", "fy"):
+        a, b = np.array(f[1][k]), np.array(f[2][k])
+        scale = np.abs(ref[k][:4]).max()
+        assert np.abs(a - b).max() <= 1e-7 * scale, k
+        assert np.abs(a - ref[k][:4]).max() <= 1e-7 * scale, k
+
+
 @pytest.mark.mpi
 @pytest.mark.parametrize("src,dst", [(2, 1), (1, 2)])
 def test_3d_restart_across_rank_counts(runs, src, dst):
