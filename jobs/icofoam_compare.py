@@ -90,7 +90,7 @@ def polymesh(gm, dz, out):
     back triangles.  Face normals point from owner to neighbour, or out of the domain."""
     from pfem2mpi.mesh import EDGE, neighbours
     N, Nc = len(gm.points), len(gm.cells)
-    nbr, faces = neighbours(gm.cells, N)
+    nbr, facet_nodes = neighbours(gm.cells, N)       # facet_nodes: (Nc, 3, 2), sorted
     c, k = np.nonzero(nbr >= 0)
     d = nbr[c, k]
     keep = c < d                              # each interior edge once, owned by the lower cell
@@ -106,7 +106,7 @@ def polymesh(gm, dz, out):
     bkeys = {}
     cb, kb = np.nonzero(nbr < 0)
     for ci, ki in zip(cb, kb):
-        bkeys[tuple(faces[ci, ki])] = (ci, ki)
+        bkeys[tuple(facet_nodes[ci, ki])] = (ci, ki)
     for t, name in enumerate(gm.names):
         e = np.sort(gm.bedges[gm.btag == t], axis=1)
         ck = np.array([bkeys[tuple(x)] for x in e])

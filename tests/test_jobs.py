@@ -73,3 +73,24 @@ def test_soak_script_counts_runs_and_killed_runs(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     last = r.stdout.strip().splitlines()[-1]
     assert last.startswith("soak: 0 failures of 3 runs (") and "killed runs" in last, last
+
+
+def test_icofoam_polymesh_of_a_triangle_mesh(cavity_gm, tmp_path):
+    """jobs/icofoam_compare.py writes the prism mesh itself (no OpenFOAM needed for that part):
+    every interior edge once, every named boundary edge once, two triangles per cell; each
+    face's owner is a cell that holds its edge."""
+    sys.path.insert(0, os.path.join(ROOT, "jobs"))
+    import icofoam_compare
+    gm = cavity_gm
+    patches = icofoam_compare.polymesh(gm, 0.1, str(tmp_path))
+    Nc = len(gm.cells)
+    edges = {tuple(sorted(e)) for c in gm.cells for e in ((c[0], c[1]), (c[1], c[2]), (c[2], c[0]))}
+    n_interior = len(edges) - len(gm.bedges)
+    sizes = {name: nf for name, _, nf, _, _ in patches}
+    assert sizes["frontAndBack"] == 2 * Nc
+    assert sum(v for k, v in sizes.items() if k != "frontAndBack") == len(gm.bedges)
+    assert patches[0][1] == n_interior                      # boundary faces start after them
+    pm = tmp_path / "constant" / "polyMesh"
+    text = (pm / "faces").read_text()
+    n_faces = int(text[text.index("\n", text.index("}")) + 1:].split()[0])
+    assert n_faces == n_interior + len(gm.bedges) + 2 * Nc
