@@ -113,7 +113,6 @@ def assemble(mesh, element, rbs, cbs, chunk=ASSEMBLY_CHUNK):
         keep = R < nrows
         # summed within the block (zeros kept: the pattern is every element coupling)
         b = sp.coo_matrix((emat.ravel()[keep], (R[keep], C[keep])), shape=(nrows, ncols)).tocsr()
-        b.sum_duplicates()
         blocks.append(b.tocoo())
         del emat, R, C, keep, b
     rows = np.concatenate([b.row for b in blocks]) if blocks else np.zeros(0, np.int32)
@@ -228,12 +227,14 @@ def constant_solver(comm, A, prefix, dim):
     chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
     if chosen or limit is None or A.getSize()[0] <= limit:
         return lu_solver(comm, A, prefix)
-    for k, v in ITERATIVE[prefix].items():
-        if not opts.hasName(prefix + k):
-            opts[prefix + k] = v
+    added = [prefix + k for k in ITERATIVE[prefix] if not opts.hasName(prefix + k)]
+    for k in added:
+        opts[k] = ITERATIVE[prefix][k[len(prefix):]]
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
     ksp.setFromOptions()
     ksp.setUp()
+    for k in added:     # the choice is this solver's: later calls must not see it as the user's
+        opts.delValue(k)
     return ksp

@@ -75,11 +75,11 @@ def test_soak_script_counts_runs_and_killed_runs(tmp_path):
     assert last.startswith("soak: 0 failures of 3 runs (") and "killed runs" in last, last
 
 
-def test_icofoam_polymesh_of_a_triangle_mesh(cavity_gm, tmp_path):
+def test_icofoam_polymesh_of_a_triangle_mesh(cavity_gm, tmp_path, monkeypatch):
     """jobs/icofoam_compare.py writes the prism mesh itself (no OpenFOAM needed for that part):
     every interior edge once, every named boundary edge once, two triangles per cell; each
     face's owner is a cell that holds its edge."""
-    sys.path.insert(0, os.path.join(ROOT, "jobs"))
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "jobs"))
     import icofoam_compare
     gm = cavity_gm
     patches = icofoam_compare.polymesh(gm, 0.1, str(tmp_path))
@@ -94,3 +94,21 @@ def test_icofoam_polymesh_of_a_triangle_mesh(cavity_gm, tmp_path):
     text = (pm / "faces").read_text()
     n_faces = int(text[text.index("\n", text.index("}")) + 1:].split()[0])
     assert n_faces == n_interior + len(gm.bedges) + 2 * Nc
+
+
+@pytest.mark.mpi
+def test_solver_benchmark_script_writes_its_table(tmp_path):
+    """jobs/bench_solvers.py on a tiny 2D mesh, two choices of the pressure solver, 2 steps."""
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_MCA_rmaps_base_oversubscribe="1")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "jobs", "bench_solvers.py"),
+                        os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--meshes", "size=0.06",
+                        "--choices", "direct", "cg_gamg", "--steps", "2", "--ranks", "1",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
+                       env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = [l.split("|")[1:-1] for l in (tmp_path / "dfg_2d1_p_.md").read_text().splitlines()
+            if l.startswith("| size=")]
+    assert [c[3].strip() for c in rows] == ["direct", "cg_gamg"]
+    iterations = [float(c[6]) for c in rows]
+    assert iterations[0] == 1.0 and iterations[1] > 1.0       # one LU application; CG iterates
+    assert rows[0][1] == rows[1][1] and int(rows[0][1]) > 100  # the same mesh, its cell count

@@ -79,7 +79,7 @@ def test_3d_summary_reports_the_constant_solvers(runs):
     # application per solve; the viscous system is CG + Jacobi in 3D
     assert s["solver_iterations"]["p_"] == 1.0
     assert 3 <= s["solver_iterations"]["vel_"] <= 100
-    assert len(s["solver_memory_mb"]["p_"]) == 2 and min(s["solver_memory_mb"]["vel_"]) >= 0
+    assert [len(v) for v in s["solver_memory_mb"].values()] == [2, 2]
     assert s["solver_setup_seconds"] > 0
 
 
