@@ -58,8 +58,10 @@ SCHEMA = {
                                                     # CFL, trapezoidal from the second
         "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e
                                                     # (arrival); e > 0 damps the kl = pi mode
-        "viscous": (str, "path"),           # K V^n: "path" (the paper: in a^n along the
-                                            # streamlines) or "mesh" (in the implicit step IV)
+        "viscous": (str, "with_pressure"),  # K V^n: "with_pressure" (split like grad p^n: along
+                                            # the path with its weight, the trapezoidal halves
+                                            # with the rest), "path" (the paper: all in a^n
+                                            # along the streamlines) or "mesh" (in step IV)
         "petsc_options": (dict, {}),
     },
     "initial": {
@@ -224,9 +226,9 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
     if not 0 <= case["solver"]["streamline_extrapolation"] <= 1:
         raise CaseError(f"{source}: solver.streamline_extrapolation must be in [0, 1]")
-    if case["solver"]["viscous"] not in ("path", "mesh"):
+    if case["solver"]["viscous"] not in ("with_pressure", "path", "mesh"):
         raise CaseError(f"{source}: solver.viscous = {case['solver']['viscous']!r}: "
-                        "expected 'path' or 'mesh'")
+                        "expected 'with_pressure', 'path' or 'mesh'")
     if case["solver"]["pressure_gradient"] not in ("trapezoidal", "path", "blend"):
         raise CaseError(f"{source}: solver.pressure_gradient = {case['solver']['pressure_gradient']!r}: "
                         "expected 'trapezoidal', 'path' or 'blend'")

@@ -53,6 +53,16 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   as accurate as "path" on DFG 2D-2 at dt 0.005 (c_L max 1.043 / 1.060) and as stable as
   "trapezoidal" on the Re 1000 mesh (100 time units at max CFL 13-14); see the README.  At
   dt 0.01 on DFG 2D-2 (max CFL 6.7) it gives c_L max +0.3% but St -3.1% (path: +13%, +0.6%).
+The viscous force K V^n (solver.viscous) is explicit along the path and implicit in IV, the
+same structure as grad p^n: a mode exp(ikx) of V^n returns as
+g = [S + b (1 - F)] / (1 + b), S = exp(-ik D) the advection, b = dt nu k^2, F as above; for
+b >> 1 (viscous number nu dt / h^2 of several) g -> 1 - F, so the path integral ("path", the
+paper) grows the same waves as p^n on the path.  Measured: DFG 2D-1 with cylinder_size 0.002 at
+dt 0.02 (nu dt / h^2 = 5, local CFL 4-5) grows grid waves round the cylinder from t ~ 3.3 and
+blows up with cylinder_size 0.001.  "with_pressure" (default) splits K V^n like grad p^n
+(blend: the node's path weight alpha along the path, 1 - alpha in the trapezoidal halves),
+with the trapezoid's |g| <= 1: stable there, and on Kovasznay flow (h = 0.0125, max CFL 10.5)
+L2 2.0e-3 against 1.13e-2 with "path"; "mesh" puts -dt K V^n in IV (g = S / (1 + b)).
 The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
 MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """
@@ -291,7 +301,10 @@ class Solver:
         self.node_alpha = np.ones(len(mesh.points))
         self.rhs_v = self.ops.K.createVecLeft()
         self.KV = self.ops.K.createVecLeft()
-        self.viscous_on_path = case["solver"]["viscous"] == "path"
+        self.viscous_rule = case["solver"]["viscous"]
+        self.viscous_on_path = self.viscous_rule != "mesh"
+        # M_L^-1 G p^n, with M_L^-1 K V^n where the viscous force follows grad p^n's split
+        self.split = Nodal(mesh, d) if self.viscous_rule == "with_pressure" else self.Pi
         self.rhs_p = self.ops.C.createVecLeft()
         self.fix_v = self.ops.K.createVecRight()
         self.fix_p = self.ops.C.createVecLeft()
@@ -364,11 +377,17 @@ class Solver:
                 w = self.node_alpha[:mesh.n_own_nodes, None]
             else:                   # p^n along the path or not
                 w = 1.0 if self.pressure_gradient == "path" else 0.0
-            wv = 1.0 if self.viscous_on_path else 0.0              # K V^n along the path or not
+            wv = {"path": 1.0, "mesh": 0.0}.get(self.viscous_rule, w)  # K V^n: with p^n's weight
+            ml = ops.ml[:, None]
             with self.KV as kv:
-                self.A.own[:] = -(wv * kv.reshape(-1, self.mesh.dim) + w * self.Pi.own) / (rho * ops.ml[:, None])
-            self.Pi.own[:] /= ops.ml[:, None]
+                kv = kv.reshape(-1, mesh.dim)
+                self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
+                if self.split is not self.Pi:         # what the trapezoidal halves split
+                    self.split.own[:] = (self.Pi.own + kv) / ml
+            self.Pi.own[:] /= ml
             self.Pi.update()
+            if self.split is not self.Pi:
+                self.split.update()
             self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
             self.A.update()
         As = (1.0 + e) * self.A.a - e * s.A_prev if extrapolate else self.A.a
@@ -384,7 +403,7 @@ class Solver:
             with self.timer("I_acceleration"):   # departure half of grad p^n (zero at Dirichlet
                 dv = np.empty_like(parts.v)      # nodes, whose known acceleration A carries it)
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
-                P.interpolate(share * self.grad_free * self.Pi.a, parts.x, parts.cell, mesh.cells,
+                P.interpolate(share * self.grad_free * self.split.a, parts.x, parts.cell, mesh.cells,
                               mesh.bary, dv)
                 parts.v -= (self.w_departure * dt / self.rho) * dv
         with self.timer("II_streamlines"):
@@ -437,9 +456,9 @@ class Solver:
                 # the arrival half of grad p^n, at the nodes; a node no particle reached takes
                 # its departure half at the node too (the backtracked path is not stored)
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
-                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * share * self.Pi.a
+                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * share * self.split.a
                 self.dVhh.a[:] += self.arrival_kick
-                self.dVhh.a[empty] -= (self.w_departure * dt / rho) * (share * self.Pi.a)[empty]
+                self.dVhh.a[empty] -= (self.w_departure * dt / rho) * (share * self.split.a)[empty]
             # at velocity-boundary nodes the increment is known; the projection's value there
             # (a fit over a one-sided shadow region) reached the interior through the mass
             # matrix of IV and the particle correction VII (Kovasznay flow, h = 0.05: single

@@ -288,4 +288,4 @@ def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     del old["mesh"]["max_cells"], old["initial"]["pressure"], old["solver"]["viscous"]
     assert case_differences(old, new) == []
     new["solver"]["viscous"] = "mesh"                  # a changed value still counts
-    assert case_differences(old, new) == ["solver.viscous: 'path' in the checkpoint, 'mesh' now"]
+    assert case_differences(old, new) == ["solver.viscous: 'with_pressure' in the checkpoint, 'mesh' now"]
