@@ -13,7 +13,7 @@ import pytest
 
 from pfem2mpi.io import read_fields
 
-from conftest import mpirun
+from conftest import ROOT, mpirun
 
 GEO = """
 SetFactory("OpenCASCADE");
@@ -75,3 +75,29 @@ def test_poiseuille_held_at_large_cfl(tmp_path, scheme):
     assert err_u < 0.02          # measured 0.011 (both)
     assert err_v < 0.02          # measured 0.013
     assert abs(slope + 0.08) < 0.08 * 0.03
+
+
+def _dfg_2d1(tmp_path, name, *sets):
+    r = mpirun(2, [os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--out", str(tmp_path / name), "--quiet",
+                   "--set", "fluid.viscosity=0.002", "--set", "time.end=8",
+                   "--set", "forces.average_from=7"] + [a for s in sets for a in ("--set", s)],
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads((tmp_path / name / "summary.json").read_text())
+
+
+@pytest.mark.slow
+def test_viscous_force_split_holds_a_steady_flow_at_a_large_viscous_number(tmp_path):
+    """DFG 2D-1's mesh at Re 10 (nu 0.002) and dt 0.04: local CFL up to 5 and nu dt / h^2 = 5
+    at the cylinder (h = 0.004).  The path integral of K V^n (solver.viscous = "path") grows
+    grid waves there (measured: max CFL 5.05 -> 6.6 from t ~ 4, c_D amplitude over [7, 8]
+    0.26); the default splits K V^n like grad p^n and stays steady, at the c_D of dt 0.02."""
+    big = _dfg_2d1(tmp_path, "dt04", "time.dt=0.04")
+    small = _dfg_2d1(tmp_path, "dt02", "time.dt=0.02")
+    f, g = big["forces"]["cylinder"], small["forces"]["cylinder"]
+    print(f"dt 0.04: max CFL {big['cfl_max']:.3f}, c_D {f['cd_mean']:.4f} +- {f['cd_amplitude']:.2e}; "
+          f"dt 0.02: c_D {g['cd_mean']:.4f}")
+    assert big["cfl_max"] < 5.3                 # measured 5.19 (the first steps)
+    assert f["cd_amplitude"] < 0.005            # measured 6.4e-4
+    assert f["cl_amplitude"] < 0.005            # measured 3.1e-4
+    assert abs(f["cd_mean"] / g["cd_mean"] - 1) < 0.01
