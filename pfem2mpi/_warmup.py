@@ -8,7 +8,7 @@ from mpi4py import MPI
 def run(dim=2):
     if dim == 3:
         return _run3()
-    from . import cellops, particles as P
+    from . import particles as P
     from .mesh import GlobalMesh, Mesh, geometry, split
     from .projection import NMOM, fit, moments
 
@@ -34,20 +34,19 @@ def run(dim=2):
     nodes = np.arange(4)
     P.backtrack(nodes, np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, m.points, m.cells, m.bary,
                 m.nbr, kind, np.ones(4), np.zeros((4, 2)))
-    cellops.warm(m.cells, m.area, m.grad)
 
 
 def _run3():
     """The kernels on one tetrahedron (all faces walls but face 0, open)."""
     from types import SimpleNamespace
 
-    from . import cellops, particles as P
+    from . import particles as P
     from .projection import fit, moments, nmom
     from .simplex import cell_geometry
 
     points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     cells = np.array([[0, 1, 2, 3]])
-    vol, bary, grad, h = cell_geometry(points, cells)
+    _, bary, _, h = cell_geometry(points, cells)
     nbr = np.full((1, 4), -1, dtype=np.int64)
     kind = np.array([[1, 0, 0, 0]], dtype=np.int64)
     m = SimpleNamespace(points=points, cells=cells, bary=bary, h=h, nbr=nbr, n_own_cells=1,
@@ -67,4 +66,3 @@ def _run3():
     fit(mom, V, np.empty_like(V), 1e-3)
     P.backtrack(np.arange(4), np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, points, cells,
                 bary, nbr, kind, np.ones(4), np.zeros((4, 3)))
-    cellops.warm(cells, vol, grad)

@@ -73,7 +73,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from . import cellops, fem, particles as P
+from . import fem, particles as P
 from .boundary import require_finite, setup as setup_bc
 from .expr import evaluate_at
 from .migration import Migrator
@@ -107,68 +107,39 @@ class Nodal:
 
 @dataclass
 class Operators:
-    """The constant operators: the two systems that are solved (stages IV and V), assembled and
-    set up once, and the other matrices of the step applied cell by cell (cellops)."""
-    mesh: object
-    rho: float
-    mu: float
-    c_vel: float          # theta_v dt: rho M + c_vel K is the viscous system
-    p_weight: np.ndarray  # per cell theta_p dt + tau: the pressure system is sum_K w_K L_K
-    tau: np.ndarray       # per cell stabilisation time scale
-    A_v: PETSc.Mat        # the two systems, Dirichlet rows and columns eliminated
-    A_p: PETSc.Mat
+    K: PETSc.Mat
+    G: PETSc.Mat
+    C: PETSc.Mat
+    S: PETSc.Mat
+    S_Pi: PETSc.Mat
+    M: PETSc.Mat
+    v_lift: PETSc.Mat
+    p_lift: PETSc.Mat
     ksp_v: PETSc.KSP
     ksp_p: PETSc.KSP
     ml: np.ndarray        # lumped mass of the owned nodes
     solver_mb: dict       # resident MB added by setting up ksp_v ("vel_") and ksp_p ("p_")
 
-    def _c(self):
-        m = self.mesh
-        return m.cells, m.area, m.grad
-
-    def gradient(self, p, out):
-        """G p (all local rows; the owned ones are complete)."""
-        return cellops.gradient(*self._c(), p, out)
-
-    def divergence(self, V, out):
-        return cellops.divergence(*self._c(), V, out)
-
-    def stab(self, p, Pi, out):
-        """S p - S_Pi Pi."""
-        return cellops.stab(*self._c(), self.tau, p, Pi, out)
-
-    def viscous(self, V, out):
-        """K V."""
-        return cellops.viscous_mass(*self._c(), self.mu, 0.0, V, out)
-
-    def mass(self, V, out):
-        """rho M V."""
-        return cellops.viscous_mass(*self._c(), 0.0, self.rho, V, out)
-
-    def vel_system(self, V, out):
-        """(rho M + theta_v dt K) V, before the Dirichlet rows and columns are eliminated."""
-        return cellops.viscous_mass(*self._c(), self.mu * self.c_vel, self.rho, V, out)
-
-    def pres_system(self, p, out):
-        """(theta_p dt L + S) p, before the Dirichlet rows and columns are eliminated."""
-        return cellops.laplace(*self._c(), self.p_weight, p, out)
-
     def destroy(self):
-        """Free the solvers (and their matrices) at the end of a run, in order, while MPI is
-        up, rather than in PETSc's clean-up at Python's exit.  (It does not cure the heap
-        corruption of SuperLU_DIST on both systems: see the README's Known limitations.)"""
-        for obj in (self.ksp_v, self.ksp_p, self.A_v, self.A_p):
+        """Free the solvers and matrices at the end of a run, in order, while MPI is up, rather
+        than in PETSc's clean-up at Python's exit.  (It does not cure the heap corruption of
+        SuperLU_DIST on both systems: see the README's Known limitations.)"""
+        for obj in (self.ksp_v, self.ksp_p, self.K, self.G, self.C, self.S, self.S_Pi, self.M,
+                    self.v_lift, self.p_lift):
             obj.destroy()
 
 
 def build_operators(mesh, bc, case, dt):
-    """Assemble the two implicit systems and set up their solvers once."""
+    """Assemble every constant matrix and factorise the two implicit systems once."""
     comm = mesh.comm
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
     th_v, th_p = case["solver"]["theta_viscous"], case["solver"]["theta_pressure"]
     area, grad, d = mesh.area, mesh.grad, mesh.dim
     n = d + 1
     tau = fem.stabilisation_tau(mesh.h, mu / rho, dt)
+
+    def assembled(element, rbs, cbs):     # element(sl): the element matrices of cells[sl]
+        return fem.assemble(mesh, element, rbs, cbs)
 
     def vel(sl):                          # rho M + theta_v dt K
         return (rho * fem.element_vector_mass(area[sl], n, d)
@@ -178,28 +149,34 @@ def build_operators(mesh, bc, case, dt):
         le = fem.element_laplace(area[sl], grad[sl])
         return th_p * dt * le + tau[sl, None, None] * le
 
-    # the lifts (free rows, fixed columns) are applied cell by cell: (A x_fixed) on free rows
-    Av, _ = fem.assemble(mesh, vel, d, d).eliminate(*(2 * (bc.vel_dof_mask(len(mesh.points), d),)))
-    Ap, _ = fem.assemble(mesh, pres, 1, 1).eliminate(*(2 * (bc.p_mask(len(mesh.points)),)))
+    K = assembled(lambda sl: fem.element_viscous(area[sl], grad[sl], mu), d, d).petsc(comm)
+    M = assembled(lambda sl: rho * fem.element_vector_mass(area[sl], n, d), d, d).petsc(comm)
+    G = assembled(lambda sl: fem.element_gradient(area[sl], grad[sl]), d, 1).petsc(comm)
+    C = assembled(lambda sl: fem.element_divergence(area[sl], grad[sl]), 1, d).petsc(comm)
+    S = assembled(lambda sl: tau[sl, None, None] * fem.element_laplace(area[sl], grad[sl]), 1, 1).petsc(comm)
+    S_Pi = assembled(lambda sl: fem.element_stab_projection(area[sl], grad[sl], tau[sl]), 1, d).petsc(comm)
+
+    vfix = bc.vel_dof_mask(len(mesh.points), d)
+    Av, v_lift = assembled(vel, d, d).eliminate(vfix, vfix)
+    pfix = bc.p_mask(len(mesh.points))
+    Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
     for k, v in case["solver"]["petsc_options"].items():
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
             opts.setValue(k.lstrip("-"), v)
     mem = {}                          # resident MB each solver's set-up added (factor, AMG)
-    A_v = Av.petsc(comm)
-    del Av
+    A = Av.petsc(comm)
     m0 = rss_mb()
-    ksp_v = fem.constant_solver(comm, A_v, "vel_", d)
+    ksp_v = fem.constant_solver(comm, A, "vel_", d)
     mem["vel_"] = rss_mb() - m0
-    A_p = Ap.petsc(comm)
-    del Ap
+    A = Ap.petsc(comm)
     m0 = rss_mb()
-    ksp_p = fem.constant_solver(comm, A_p, "p_", d)
+    ksp_p = fem.constant_solver(comm, A, "p_", d)
     mem["p_"] = rss_mb() - m0
 
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
-    return Operators(mesh, rho, mu, th_v * dt, th_p * dt + tau, tau, A_v, A_p, ksp_v, ksp_p,
+    return Operators(K, G, C, S, S_Pi, M, v_lift.petsc(comm), p_lift.petsc(comm), ksp_v, ksp_p,
                      ml[:mesh.n_own_nodes].copy(), mem)
 
 
@@ -322,17 +299,15 @@ class Solver:
         if self.blend:
             self.blend_cfl = case["solver"]["blend_cfl"]
         self.node_alpha = np.ones(len(mesh.points))
-        self.rhs_v = self.ops.A_v.createVecLeft()
-        self.KV = np.zeros((mesh.n_own_nodes, d))          # K V^n of the owned nodes
-        self.work_n = np.zeros(len(mesh.points))           # cell-by-cell products (local rows)
-        self.work_nd = np.zeros((len(mesh.points), d))
-        self.work_nd2 = np.zeros((len(mesh.points), d))
+        self.rhs_v = self.ops.K.createVecLeft()
+        self.KV = self.ops.K.createVecLeft()
         self.viscous_rule = case["solver"]["viscous"]
         self.viscous_on_path = self.viscous_rule != "mesh"
         # M_L^-1 G p^n, with M_L^-1 K V^n where the viscous force follows grad p^n's split
         self.split = Nodal(mesh, d) if self.viscous_rule == "with_pressure" else self.Pi
-        self.rhs_p = self.ops.A_p.createVecLeft()
-        self.work_n2 = np.zeros(len(mesh.points))
+        self.rhs_p = self.ops.C.createVecLeft()
+        self.fix_v = self.ops.K.createVecRight()
+        self.fix_p = self.ops.C.createVecLeft()
         self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
                              mesh.ghost_nodes.astype(PETSc.IntType), nmom(d))
         self.ml2 = np.repeat(self.ops.ml, d)
@@ -395,10 +370,8 @@ class Solver:
         extrapolate = e and s.V_prev is not None
         Vs = (1.0 + e) * s.V.a - e * s.V_prev if extrapolate else s.V.a
         with self.timer("I_acceleration"):
-            no = mesh.n_own_nodes
-            self.Pi.own[:] = ops.gradient(s.p.a[:, 0], self.work_nd)[:no]     # G p
-            kv = self.KV
-            kv[:] = ops.viscous(s.V.a, self.work_nd)[:no]                    # K V
+            ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
+            ops.K.mult(s.V.vec, self.KV)                      # K V
             if self.blend:          # p^n along the path with the weight alpha of each node
                 self.path_weight(Vs)
                 w = self.node_alpha[:mesh.n_own_nodes, None]
@@ -406,9 +379,11 @@ class Solver:
                 w = 1.0 if self.pressure_gradient == "path" else 0.0
             wv = {"path": 1.0, "mesh": 0.0}.get(self.viscous_rule, w)  # K V^n: with p^n's weight
             ml = ops.ml[:, None]
-            self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
-            if self.split is not self.Pi:             # what the trapezoidal halves split
-                self.split.own[:] = (self.Pi.own + kv) / ml
+            with self.KV as kv:
+                kv = kv.reshape(-1, mesh.dim)
+                self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
+                if self.split is not self.Pi:         # what the trapezoidal halves split
+                    self.split.own[:] = (self.Pi.own + kv) / ml
             self.Pi.own[:] /= ml
             self.Pi.update()
             if self.split is not self.Pi:
@@ -503,14 +478,12 @@ class Solver:
             fixv = self.work2
             fixv.a[:] = 0.0
             fixv.a[bc.vel_nodes] = VD1 - s.V.a[bc.vel_nodes]
-            no = self.mesh.n_own_nodes
-            # rho M dVhh - (rho M + theta dt K) x_fixed: the lift of the fixed values
-            rhs = ops.mass(self.dVhh.a, self.work_nd)[:no]
-            rhs -= ops.vel_system(fixv.a, self.work_nd2)[:no]
+            ops.M.mult(self.dVhh.vec, self.rhs_v)
             if not self.viscous_on_path:          # the viscous force of V^n on the mesh
-                rhs -= dt * self.KV
+                self.rhs_v.axpy(-dt, self.KV)
+            ops.v_lift.mult(fixv.vec, self.fix_v)
+            self.rhs_v.axpy(-1.0, self.fix_v)
             with self.rhs_v as r:
-                r[:] = rhs.ravel()
                 r[self.vdof_own] = fixv.own.ravel()[self.vdof_own]
             ops.ksp_v.solve(self.rhs_v, self.dV.vec)
             check_solve(ops.ksp_v, "viscous (vel_)", s.step + 1)
@@ -530,14 +503,15 @@ class Solver:
             if self.bc_unsteady:
                 bc.check_pressure(self.comm, mesh, pD1, t1)
             fixp.a[bc.p_nodes, 0] = pD1 - s.p.a[bc.p_nodes, 0]
-            no = mesh.n_own_nodes
-            # -rho C V~ - (S p^n - S_Pi Pi^n) - (theta dt L + S) p_fixed
-            rhs = -self.rho * ops.divergence(self.Vt.a, self.work_n)[:no]
-            rhs -= ops.stab(s.p.a[:, 0], self.Pi.a, self.work_n2)[:no]
-            rhs -= ops.pres_system(fixp.a[:, 0], self.work_n2)[:no]
+            ops.C.mult(self.Vt.vec, self.rhs_p)
+            self.rhs_p.scale(-self.rho)
+            ops.S.mult(s.p.vec, self.fix_p)
+            self.rhs_p.axpy(-1.0, self.fix_p)
+            ops.S_Pi.multAdd(self.Pi.vec, self.rhs_p, self.rhs_p)
+            ops.p_lift.mult(fixp.vec, self.fix_p)
+            self.rhs_p.axpy(-1.0, self.fix_p)
             pdofs = bc.p_nodes[self.pn_own]
             with self.rhs_p as r:
-                r[:] = rhs
                 r[pdofs] = fixp.a[pdofs, 0]
             ops.ksp_p.solve(self.rhs_p, self.dp.vec)
             check_solve(ops.ksp_p, "pressure (p_)", s.step + 1)
@@ -550,8 +524,8 @@ class Solver:
         Returns V^n."""
         mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
         with self.timer("VI_IX_correction"):
-            no = mesh.n_own_nodes
-            self.dPi.own[:] = self.ops.gradient(self.dp.a[:, 0], self.work_nd)[:no] / self.ops.ml[:, None]
+            self.ops.G.mult(self.dp.vec, self.dPi.vec)
+            self.dPi.own[:] /= self.ops.ml[:, None]
             V0 = s.V.a.copy()
             s.V.own[:] = self.Vt.own - self.theta * dt / rho * self.dPi.own
             s.V.a[bc.vel_nodes[self.vn_own]] = VD1[self.vn_own]
