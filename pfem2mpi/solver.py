@@ -112,8 +112,8 @@ class Operators:
     C: PETSc.Mat
     S: PETSc.Mat
     S_Pi: PETSc.Mat
-    M: PETSc.Mat
-    v_lift: PETSc.Mat
+    A_v: PETSc.Mat        # rho M + theta_v dt K, Dirichlet rows and columns eliminated
+    c_vel: float          # theta_v dt
     p_lift: PETSc.Mat
     ksp_v: PETSc.KSP
     ksp_p: PETSc.KSP
@@ -124,8 +124,8 @@ class Operators:
         """Free the solvers and matrices at the end of a run, in order, while MPI is up, rather
         than in PETSc's clean-up at Python's exit.  (It does not cure the heap corruption of
         SuperLU_DIST on both systems: see the README's Known limitations.)"""
-        for obj in (self.ksp_v, self.ksp_p, self.K, self.G, self.C, self.S, self.S_Pi, self.M,
-                    self.v_lift, self.p_lift):
+        for obj in (self.ksp_v, self.ksp_p, self.K, self.G, self.C, self.S, self.S_Pi, self.A_v,
+                    self.p_lift):
             obj.destroy()
 
 
@@ -150,14 +150,13 @@ def build_operators(mesh, bc, case, dt):
         return th_p * dt * le + tau[sl, None, None] * le
 
     K = assembled(lambda sl: fem.element_viscous(area[sl], grad[sl], mu), d, d).petsc(comm)
-    M = assembled(lambda sl: rho * fem.element_vector_mass(area[sl], n, d), d, d).petsc(comm)
     G = assembled(lambda sl: fem.element_gradient(area[sl], grad[sl]), d, 1).petsc(comm)
     C = assembled(lambda sl: fem.element_divergence(area[sl], grad[sl]), 1, d).petsc(comm)
     S = assembled(lambda sl: tau[sl, None, None] * fem.element_laplace(area[sl], grad[sl]), 1, 1).petsc(comm)
     S_Pi = assembled(lambda sl: fem.element_stab_projection(area[sl], grad[sl], tau[sl]), 1, d).petsc(comm)
 
     vfix = bc.vel_dof_mask(len(mesh.points), d)
-    Av, v_lift = assembled(vel, d, d).eliminate(vfix, vfix)
+    Av, _ = assembled(vel, d, d).eliminate(vfix, vfix)   # no lift, no M: see Solver.viscous
     pfix = bc.p_mask(len(mesh.points))
     Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
@@ -165,9 +164,10 @@ def build_operators(mesh, bc, case, dt):
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
             opts.setValue(k.lstrip("-"), v)
     mem = {}                          # resident MB each solver's set-up added (factor, AMG)
-    A = Av.petsc(comm)
+    A_v = Av.petsc(comm)
+    del Av
     m0 = rss_mb()
-    ksp_v = fem.constant_solver(comm, A, "vel_", d)
+    ksp_v = fem.constant_solver(comm, A_v, "vel_", d)
     mem["vel_"] = rss_mb() - m0
     A = Ap.petsc(comm)
     m0 = rss_mb()
@@ -176,7 +176,7 @@ def build_operators(mesh, bc, case, dt):
 
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
-    return Operators(K, G, C, S, S_Pi, M, v_lift.petsc(comm), p_lift.petsc(comm), ksp_v, ksp_p,
+    return Operators(K, G, C, S, S_Pi, A_v, th_v * dt, p_lift.petsc(comm), ksp_v, ksp_p,
                      ml[:mesh.n_own_nodes].copy(), mem)
 
 
@@ -306,7 +306,8 @@ class Solver:
         # M_L^-1 G p^n, with M_L^-1 K V^n where the viscous force follows grad p^n's split
         self.split = Nodal(mesh, d) if self.viscous_rule == "with_pressure" else self.Pi
         self.rhs_p = self.ops.C.createVecLeft()
-        self.fix_v = self.ops.K.createVecRight()
+        self.fix_v = self.ops.K.createVecLeft()
+        self.y_free = self.ops.A_v.createVecRight()
         self.fix_p = self.ops.C.createVecLeft()
         self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
                              mesh.ghost_nodes.astype(PETSc.IntType), nmom(d))
@@ -478,11 +479,18 @@ class Solver:
             fixv = self.work2
             fixv.a[:] = 0.0
             fixv.a[bc.vel_nodes] = VD1 - s.V.a[bc.vel_nodes]
-            ops.M.mult(self.dVhh.vec, self.rhs_v)
+            # rho M dVhh - A x_fixed on the free rows (A = rho M + theta dt K, x_fixed = fixv):
+            # with y = dVhh - fixv, zero at the fixed dofs (there dVhh = fixv, stage III), that
+            # is A_v y - theta dt K dVhh, A_v the eliminated system: neither M nor the lift
+            # (free rows, fixed columns of A) is stored
+            with self.y_free as y:
+                y[:] = self.dVhh.own.ravel()
+                y[self.vdof_own] = 0.0
+            ops.A_v.mult(self.y_free, self.rhs_v)
+            ops.K.mult(self.dVhh.vec, self.fix_v)
+            self.rhs_v.axpy(-ops.c_vel, self.fix_v)
             if not self.viscous_on_path:          # the viscous force of V^n on the mesh
                 self.rhs_v.axpy(-dt, self.KV)
-            ops.v_lift.mult(fixv.vec, self.fix_v)
-            self.rhs_v.axpy(-1.0, self.fix_v)
             with self.rhs_v as r:
                 r[self.vdof_own] = fixv.own.ravel()[self.vdof_own]
             ops.ksp_v.solve(self.rhs_v, self.dV.vec)
