@@ -91,13 +91,12 @@ def test_viscous_force_split_holds_a_steady_flow_at_a_large_viscous_number(tmp_p
     """DFG 2D-1's mesh at Re 10 (nu 0.002) and dt 0.04: local CFL up to 5 and nu dt / h^2 = 5
     at the cylinder (h = 0.004).  The path integral of K V^n (solver.viscous = "path") grows
     grid waves there (measured: max CFL 5.05 -> 6.6 from t ~ 4, c_D amplitude over [7, 8]
-    0.26); the default splits K V^n like grad p^n and stays steady, at the c_D of dt 0.02."""
+    0.26); the default splits K V^n like grad p^n and stays steady, at the c_D of half the
+    step (8.4407 at dt 0.02, where both rules are steady; measured 2026-12-17)."""
     big = _dfg_2d1(tmp_path, "dt04", "time.dt=0.04")
-    small = _dfg_2d1(tmp_path, "dt02", "time.dt=0.02")
-    f, g = big["forces"]["cylinder"], small["forces"]["cylinder"]
-    print(f"dt 0.04: max CFL {big['cfl_max']:.3f}, c_D {f['cd_mean']:.4f} +- {f['cd_amplitude']:.2e}; "
-          f"dt 0.02: c_D {g['cd_mean']:.4f}")
+    f = big["forces"]["cylinder"]
+    print(f"dt 0.04: max CFL {big['cfl_max']:.3f}, c_D {f['cd_mean']:.4f} +- {f['cd_amplitude']:.2e}")
     assert big["cfl_max"] < 5.3                 # measured 5.19 (the first steps)
     assert f["cd_amplitude"] < 0.005            # measured 6.4e-4
     assert f["cl_amplitude"] < 0.005            # measured 3.1e-4
-    assert abs(f["cd_mean"] / g["cd_mean"] - 1) < 0.01
+    assert abs(f["cd_mean"] / 8.4407 - 1) < 0.01  # measured 8.4421
