@@ -4,4 +4,4 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 source ./setup.sh
-.venv/bin/python -m pytest -v --timeout=900 -p no:cacheprovider tests "$@"
+.venv/bin/python -m pytest -v --timeout=900 --durations=25 -p no:cacheprovider tests "$@"
