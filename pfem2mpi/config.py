@@ -62,6 +62,10 @@ SCHEMA = {
                                             # the path with its weight, the trapezoidal halves
                                             # with the rest), "path" (the paper: all in a^n
                                             # along the streamlines) or "mesh" (in step IV)
+        "boundary_acceleration": (str, "extrapolated"),  # at velocity-boundary nodes:
+                                            # "extrapolated" (the material acceleration where
+                                            # the flow crosses, from the interior; see
+                                            # boundary_accel.py) or "time_derivative" (dV_D/dt)
         "petsc_options": (dict, {}),
     },
     "initial": {
@@ -226,6 +230,10 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
     if not 0 <= case["solver"]["streamline_extrapolation"] <= 1:
         raise CaseError(f"{source}: solver.streamline_extrapolation must be in [0, 1]")
+    if case["solver"]["boundary_acceleration"] not in ("extrapolated", "time_derivative"):
+        raise CaseError(f"{source}: solver.boundary_acceleration = "
+                        f"{case['solver']['boundary_acceleration']!r}: expected 'extrapolated' or "
+                        "'time_derivative'")
     if case["solver"]["viscous"] not in ("with_pressure", "path", "mesh"):
         raise CaseError(f"{source}: solver.viscous = {case['solver']['viscous']!r}: "
                         "expected 'with_pressure', 'path' or 'mesh'")

@@ -274,7 +274,8 @@ def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dt
 
 
 @njit(cache=True, fastmath=True)
-def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells, D):
+def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr, edge_kind,
+            n_own_cells, D):
     """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
     acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
     step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
@@ -282,9 +283,12 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
     Works on particles with status ACTIVE or UNLOCATED; leaves each DONE (in an owned cell),
     MIGRATE (in a ghost cell: the owner continues from the same state), UNLOCATED (its new
     position lies beyond this rank's cells: the owner of `cell` finishes the location) or OUTFLOW.
-    A particle pushed into a wall is held just inside it and takes the local velocity: the
-    discrete V^n is tangent to walls only at the nodes, and momentum carried into a wall would
-    come back through the projection as a spurious force.
+    A particle pushed into a velocity boundary (a wall, or a stretch the fluid leaves through) is
+    held just inside it for the rest of the step and takes the local velocity V(x_b) plus the
+    rest of dt times A_time(x_b), the boundary value's local rate dV_D/dt (it no longer moves
+    with the fluid, so the material acceleration A does not apply): the discrete V^n is tangent
+    to walls only at the nodes, and momentum carried into a wall would come back through the
+    projection as a spurious force.
     Returns the number of sub-steps taken and of halo overruns (a midpoint beyond the ghost layer,
     integrated with an Euler sub-step instead).
     """
@@ -308,6 +312,7 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
         for a in range(d):
             px[a] = x[p, a]
             pv[a] = v[p, a]
+        held = False
         if st == UNLOCATED:
             r, c = _walk(c, px, bary, nbr, edge_kind, lam, D)
             if r == HIT_OPEN:
@@ -316,14 +321,16 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
             if r == HIT_HALO:
                 cell[p] = c
                 continue
-            if r == HIT_WALL:
-                _clamp(points, cells, c, lam, px, D)
-                _interp(V, cells, c, lam, pv, D)
+            held = r == HIT_WALL
             st = ACTIVE
         else:
             _lam(bary, c, px, lam, D)
         n_left = nsub[p]
         hs = dts[p]
+        if held:
+            _clamp(points, cells, c, lam, px, D)
+            _held(V, A_time, cells, c, lam, n_left * hs, pv, acc, D)
+            n_left = 0
         while n_left > 0:
             # lam are the coordinates of px in c
             _interp(V, cells, c, lam, u, D)
@@ -365,7 +372,8 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
                 break
             if r == HIT_WALL:
                 _clamp(points, cells, cn, nlam, nx, D)
-                _interp(V, cells, cn, nlam, pv, D)
+                _held(V, A_time, cells, cn, nlam, n_left * hs, pv, acc, D)
+                n_left = 0
             for a in range(d):
                 px[a] = nx[a]
             c = cn
@@ -382,20 +390,32 @@ def _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_
     return taken, overruns
 
 
-def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
+@njit(cache=True, inline="always")
+def _held(V, A_time, cells, c, lam, rest, pv, work, D):
+    """The velocity of a particle held at a velocity boundary for the time rest: V(x) plus
+    rest * A_time(x)."""
+    _interp(V, cells, c, lam, pv, D)
+    _interp(A_time, cells, c, lam, work, D)
+    for a in range(len(D)):
+        pv[a] += rest * work[a]
+
+
+def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells,
+           A_time=None):
     """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
 
     Triangles use _advect_tri, the same steps unrolled for three vertices with the point and
     its coordinates in registers: in 2D the generic _advect is about 30 % slower (24 against
     33 million sub-steps/s, jobs/bench_streamlines.py, one core), and with fastmath the
     compiler contracts the two into FMAs differently (a few ulps per step).  Every other kernel
-    is generic.
+    is generic.  A_time (default zero): dV_D/dt, for particles held at a velocity boundary.
     """
+    A_time = np.zeros_like(V) if A_time is None else A_time
     if x.shape[1] == 2:
-        return _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
-                           n_own_cells)
-    return _advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind,
-                   n_own_cells, _dim(x))
+        return _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr,
+                           edge_kind, n_own_cells)
+    return _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr,
+                   edge_kind, n_own_cells, _dim(x))
 
 
 # ------------------------------------------------------------- the triangle streamline kernel
@@ -467,8 +487,17 @@ def _clamp_tri(points, cells, c, l0, l1, l2):
             l0 * points[i, 1] + l1 * points[j, 1] + l2 * points[k, 1], l0, l1, l2)
 
 
+@njit(cache=True, inline="always")
+def _held_tri(V, A_time, cells, c, l0, l1, l2, rest):
+    """_held for triangles."""
+    ux, uy = _interp_tri(V, cells, c, l0, l1, l2)
+    ax, ay = _interp_tri(A_time, cells, c, l0, l1, l2)
+    return ux + rest * ax, uy + rest * ay
+
+
 @njit(cache=True, fastmath=True)
-def _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells):
+def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr, edge_kind,
+                n_own_cells):
     """advect (see _advect) unrolled for triangles: (x, y) and (l0, l1, l2) as scalars."""
     taken = 0
     overruns = 0
@@ -479,6 +508,7 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, e
         c = cell[p]
         px, py = x[p, 0], x[p, 1]
         vx, vy = v[p, 0], v[p, 1]
+        held = False
         if st == UNLOCATED:
             r, c, l0, l1, l2 = _walk_tri(c, px, py, bary, nbr, edge_kind)
             if r == HIT_OPEN:
@@ -487,14 +517,16 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, e
             if r == HIT_HALO:
                 cell[p] = c
                 continue
-            if r == HIT_WALL:
-                px, py, l0, l1, l2 = _clamp_tri(points, cells, c, l0, l1, l2)
-                vx, vy = _interp_tri(V, cells, c, l0, l1, l2)
+            held = r == HIT_WALL
             st = ACTIVE
         else:
             l0, l1, l2 = _lam_tri(bary, c, px, py)
         n_left = nsub[p]
         hs = dts[p]
+        if held:
+            px, py, l0, l1, l2 = _clamp_tri(points, cells, c, l0, l1, l2)
+            vx, vy = _held_tri(V, A_time, cells, c, l0, l1, l2, n_left * hs)
+            n_left = 0
         while n_left > 0:
             # (l0, l1, l2) are the coordinates of (px, py) in c
             ux, uy = _interp_tri(V, cells, c, l0, l1, l2)
@@ -531,7 +563,8 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, e
                 break
             if r == HIT_WALL:
                 nx, ny, n0, n1, n2 = _clamp_tri(points, cells, cn, n0, n1, n2)
-                vx, vy = _interp_tri(V, cells, cn, n0, n1, n2)
+                vx, vy = _held_tri(V, A_time, cells, cn, n0, n1, n2, n_left * hs)
+                n_left = 0
             px, py, c = nx, ny, cn
             l0, l1, l2 = n0, n1, n2
         if st == ACTIVE:
@@ -696,25 +729,38 @@ def initial_particles(mesh, per_sub, V):
 
 @njit(cache=True)
 def _locate_inside(c, xp, points, cells, bary, nbr, edge_kind, lam, D):
-    """Locate the point xp from cell c, clamping it (xp) inside the domain at a boundary; lam
-    gets its coordinates.  Returns (ok, cell), ok False when the point lies beyond this rank's
+    """Locate the point xp from cell c; lam gets its coordinates.  Returns (code, cell): 0 found,
+    1 beyond the domain's boundary (xp is then clamped just inside it), 2 beyond this rank's
     cells."""
     r, c = _walk(c, xp, bary, nbr, edge_kind, lam, D)
     if r == HIT_HALO:
-        return False, c
+        return 2, c
     if r != FOUND:
         _clamp(points, cells, c, lam, xp, D)
-    return True, c
+        return 1, c
+    return 0, c
+
+
+@njit(cache=True, inline="always")
+def _dist(x, y):
+    s = 0.0
+    for a in range(len(x)):
+        s += (x[a] - y[a]) ** 2
+    return np.sqrt(s)
 
 
 @njit(cache=True)
-def _backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
-               node_h, out, D):
+def _backtrack(nodes, node_cell, V, A, A_time, F_dep, dt, courant, max_sub, points, cells, bary,
+               nbr, edge_kind, node_h, out, D):
     """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
     backwards from the node for dt (midpoint sub-steps) and set out[i] = V(x_d) - V(x_i) plus
-    the acceleration integrated along the path, i.e. the increment a particle arriving at the node
-    would have brought.  Returns the number of nodes whose path left this rank's cells (those
-    keep the value already in out)."""
+    the acceleration A integrated along the path plus F_dep(x_d) (a departure kick: the
+    trapezoidal half of grad p^n), i.e. the increment a particle arriving at the node would have
+    brought.  A path that reaches the domain's boundary before dt (the fluid entered there) stops
+    at the entry point x_b and takes V(x_b) plus the rest of dt times A_time(x_b), the local rate
+    dV_D/dt of the boundary value: before it entered, that fluid did not move through the mesh.
+    Returns the number of nodes whose path left this rank's cells (those keep the value already
+    in out)."""
     d = len(D)
     px = np.empty(d)
     mx = np.empty(d)
@@ -722,6 +768,7 @@ def _backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary
     u = np.empty(d)
     acc = np.empty(d)
     g = np.empty(d)
+    zero = np.zeros(d)
     lam = np.empty(d + 1)
     mlam = np.empty(d + 1)
     failed = 0
@@ -733,39 +780,60 @@ def _backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary
             g[a] = 0.0
         _lam(bary, c, px, lam, D)
         _interp(V, cells, c, lam, u0, D)
-        s = u0[0] * u0[0]
-        for a in range(1, d):
-            s += u0[a] * u0[a]
-        n = int(np.ceil(np.sqrt(s) * dt / (courant * node_h[i])))
+        speed = _dist(u0, zero)
+        n = int(np.ceil(speed * dt / (courant * node_h[i])))
         n = min(max(n, 1), max_sub)
         hs = dt / n
-        ok = True
+        elapsed = 0.0         # time spent inside the domain
+        code = 0
         for _ in range(n):
             _interp(V, cells, c, lam, u, D)
             for a in range(d):
                 mx[a] = px[a] - 0.5 * hs * u[a]
-            ok, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam, D)
-            if not ok:
+            code, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam, D)
+            if code == 1:     # entered in the first half of this sub-step: at mx (clamped)
+                _interp(A, cells, c, lam, acc, D)
+                tau = min(_dist(mx, px) / max(_dist(u, zero), 1e-300), hs)
+                for a in range(d):
+                    g[a] += tau * acc[a]
+                    px[a] = mx[a]
+                elapsed += tau
+                c = cm
+                for k in range(d + 1):
+                    lam[k] = mlam[k]
+            if code != 0:
                 break
             _interp(V, cells, cm, mlam, u, D)
             _interp(A, cells, cm, mlam, acc, D)
             for a in range(d):
-                g[a] += hs * acc[a]
+                mx[a] = px[a]                 # the sub-step's start
                 px[a] = px[a] - hs * u[a]
-            ok, c = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam, D)
-            if not ok:
+            code, c = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam, D)
+            tau = hs if code != 1 else min(_dist(px, mx) / max(_dist(u, zero), 1e-300), hs)
+            for a in range(d):
+                g[a] += tau * acc[a]
+            elapsed += tau
+            if code != 0:
                 break
-        if not ok:
+        if code == 2:
             failed += 1
             continue
         _interp(V, cells, c, lam, u, D)
+        if code == 1:
+            _interp(A_time, cells, c, lam, acc, D)
+            for a in range(d):
+                u[a] += (dt - elapsed) * acc[a]
+        _interp(F_dep, cells, c, lam, acc, D)
         for a in range(d):
-            out[i, a] = u[a] + g[a] - u0[a]
+            out[i, a] = u[a] + g[a] + acc[a] - u0[a]
     return failed
 
 
 def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
-              node_h, out):
-    """See _backtrack; returns the number of nodes whose path left this rank's cells."""
-    return _backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr,
-                      edge_kind, node_h, out, _dim(points))
+              node_h, out, A_time=None, F_dep=None):
+    """See _backtrack (A_time and F_dep default to zero); returns the number of nodes whose path
+    left this rank's cells."""
+    A_time = np.zeros_like(V) if A_time is None else A_time
+    F_dep = np.zeros_like(V) if F_dep is None else F_dep
+    return _backtrack(nodes, node_cell, V, A, A_time, F_dep, dt, courant, max_sub, points, cells,
+                      bary, nbr, edge_kind, node_h, out, _dim(points))

@@ -75,6 +75,7 @@ from petsc4py import PETSc
 
 from . import fem, particles as P
 from .boundary import require_finite, setup as setup_bc
+from .boundary_accel import BoundaryAcceleration
 from .expr import evaluate_at
 from .migration import Migrator
 from .parallel import RunError, ghost_vec, rss_mb, update_ghosts
@@ -305,6 +306,9 @@ class Solver:
         self.viscous_on_path = self.viscous_rule != "mesh"
         # M_L^-1 G p^n, with M_L^-1 K V^n where the viscous force follows grad p^n's split
         self.split = Nodal(mesh, d) if self.viscous_rule == "with_pressure" else self.Pi
+        self.boundary_accel = BoundaryAcceleration(mesh, self.bc, case["solver"]["boundary_acceleration"])
+        self.a_interior = Nodal(mesh, d)     # what the particles integrate, all shares together
+        self.A_time = np.zeros((len(mesh.points), d))   # dV_D/dt at velocity nodes, 0 elsewhere
         self.rhs_p = self.ops.C.createVecLeft()
         self.fix_v = self.ops.K.createVecLeft()
         self.y_free = self.ops.A_v.createVecRight()
@@ -385,12 +389,18 @@ class Solver:
                 self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
                 if self.split is not self.Pi:         # what the trapezoidal halves split
                     self.split.own[:] = (self.Pi.own + kv) / ml
+                on_path = 0.0 if self.viscous_rule == "mesh" else 1.0
+                self.a_interior.own[:] = -(on_path * kv + self.Pi.own) / (rho * ml)
             self.Pi.own[:] /= ml
             self.Pi.update()
             if self.split is not self.Pi:
                 self.split.update()
-            self.A.a[bc.vel_nodes[self.vn_own]] = ((VD1 - VD0) / dt)[self.vn_own]
+            # velocity-boundary nodes: the material acceleration (boundary_accel.py)
+            self.a_interior.update()
+            vn = bc.vel_nodes
+            self.A.a[vn[self.vn_own]] = self.boundary_accel(self.a_interior.a, VD0, VD1, dt)[self.vn_own]
             self.A.update()
+            self.A_time[vn] = (VD1 - VD0) / dt
         As = (1.0 + e) * self.A.a - e * s.A_prev if extrapolate else self.A.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
         return Vs, As
@@ -416,7 +426,7 @@ class Solver:
             def integrate(pp):
                 taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
                                        As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                                       self.bc.edge_kind, mesh.n_own_cells)
+                                       self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time)
                 self.counters.substeps += taken
                 self.counters.overruns += over
 
@@ -448,18 +458,20 @@ class Solver:
             fallback = dt * self.A.a
             self.dVhh.a[:], empty = project(mesh, parts.x, parts.v - Vn_at, parts.cell, self.mom,
                                             fallback, linear=self.pc["projection"] == "linear")
-            # nodes no particle reached: a virtual particle traced back along the streamline
+            trapezoid = self.pressure_gradient in ("trapezoidal", "blend")
+            if trapezoid:
+                share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
+                split = share * self.split.a
+            # nodes no particle reached: a virtual particle traced back along the streamline,
+            # with the departure half of grad p^n where it departs
             self.counters.backtrack_failed += P.backtrack(
                 empty, self.node_cell, Vs, As, dt, self.pc["substep_courant"],
                 self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                bc.edge_kind, self.node_h, self.dVhh.a)
-            if self.pressure_gradient in ("trapezoidal", "blend"):
-                # the arrival half of grad p^n, at the nodes; a node no particle reached takes
-                # its departure half at the node too (the backtracked path is not stored)
-                share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
-                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * share * self.split.a
+                bc.edge_kind, self.node_h, self.dVhh.a, A_time=self.A_time,
+                F_dep=-(self.w_departure * dt / rho) * self.grad_free * split if trapezoid else None)
+            if trapezoid:               # the arrival half of grad p^n, at the nodes
+                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * split
                 self.dVhh.a[:] += self.arrival_kick
-                self.dVhh.a[empty] -= (self.w_departure * dt / rho) * (share * self.split.a)[empty]
             # at velocity-boundary nodes the increment is known; the projection's value there
             # (a fit over a one-sided shadow region) reached the interior through the mass
             # matrix of IV and the particle correction VII (Kovasznay flow, h = 0.05: single

@@ -361,6 +361,26 @@ def test_wall_clamps_and_open_face_gives_outflow_3d(cube):
             assert np.allclose(parts.x, x + U) and np.allclose(parts.v, [0.0, 0.0, 5.0])
 
 
+def test_particle_held_at_a_wall_takes_the_boundary_rate_for_the_rest_of_the_step(cube):
+    """Pushed through the wall x = 0 in the first of two sub-steps of 0.5: held there for the
+    second with v = V + 0.5 * A_time (A_time = dV_D/dt), not the material acceleration A."""
+    m = cube
+    cell = np.arange(len(m.cells))
+    x = m.points[m.cells].mean(axis=1)
+    U = np.array([-4.0, 0.0, 0.0])
+    V = np.tile(U, (len(m.points), 1))
+    A = np.tile([0.0, 0.0, 5.0], (len(m.points), 1))
+    A_time = np.tile([1.0, -2.0, 0.5], (len(m.points), 1))
+    parts = P.Particles(len(cell), x=x, v=np.zeros_like(x), cell=cell)
+    parts.nsub[:] = 2
+    parts.dts[:] = 0.5
+    taken, _ = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+                        m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells, A_time=A_time)
+    assert taken == len(cell) and (parts.status == P.DONE).all() and (parts.nsub == 0).all()
+    assert parts.x[:, 0].max() < 1e-5
+    assert np.abs(parts.v - (U + 0.5 * A_time[0])).max() < 1e-13
+
+
 def test_audit_3d(cube):
     m = cube
     nc = len(m.cells)
@@ -445,7 +465,7 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
                    parts.nsub, parts.dts)
         parts.status[:] = P.ACTIVE
         r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
-                   m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
+                   0.5 * A, m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
         res.append((r, parts))
     (r1, p1), (r2, p2) = res
     assert r1 == r2 and r1[0] > len(p1)
