@@ -68,6 +68,8 @@ def test_override_and_defaults(tmp_path):
     (["solver.pressure_gradient='midpoint'"], "pressure_gradient"),
     (["solver.pressure_offcentring=0.7"], "pressure_offcentring"),
     (["solver.viscous='both'"], "solver.viscous = 'both': expected 'with_pressure', 'path' or 'mesh'"),
+    (["solver.boundary_acceleration='exact'"],
+     "solver.boundary_acceleration = 'exact': expected 'extrapolated' or 'time_derivative'"),
     (["solver.blend_cfl=[4.0, 2.0]"], "solver.blend_cfl = [4.0, 2.0]: expected two CFL numbers"),
     (["initial.pressure='x.real'"], "initial.pressure = 'x.real': 'x.real' (Attribute)"),
     (["initial.pressure=true"], "initial.pressure = True: expected a number or an expression"),
