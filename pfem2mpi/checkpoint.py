@@ -36,6 +36,8 @@ MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.p
               "time.end", "time.max_steps", "time.dt", "time.max_cfl",
               "forces.average_from", "forces.smooth_time"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
+# keys added with a new default behaviour: a checkpoint written before them ran with this one
+ABSENT_MEANS = {"solver.viscous": "path", "solver.boundary_acceleration": "time_derivative"}
 
 
 class CheckpointError(CaseError):
@@ -167,10 +169,12 @@ def case_differences(old, new):
     """Keys (section.key) whose values differ between two resolved cases, except those a
     restart may change."""
     a, b = _flat(old), _flat(new)
-    for k in set(b) - set(a):       # a key added since the checkpoint was written: its default
-        sec, _, key = k.partition(".")
+    for k in set(b) - set(a):       # a key added since the checkpoint was written: its default,
+        sec, _, key = k.partition(".")   # or the behaviour of before where that changed
         typ_default = SCHEMA.get(sec, {}).get(key)
-        if typ_default is not None and typ_default[1] is not REQUIRED:
+        if k in ABSENT_MEANS:
+            a[k] = ABSENT_MEANS[k]
+        elif typ_default is not None and typ_default[1] is not REQUIRED:
             a[k] = typ_default[1]
     diffs = []
     for k in sorted(set(a) | set(b)):

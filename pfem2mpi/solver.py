@@ -6,8 +6,9 @@ Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
   C        int N_q div(N_j) (weak divergence)     L   int grad N . grad N
   S, S_Pi  pressure stabilisation int tau grad q . (grad p - Pi), Pi the projected grad p
 
-  I    a^n = M_L^-1 (-K V^n - G p^n) / rho  (= (g - Pi)^n / rho); at Dirichlet nodes dV_D/dt
-       (without the G p^n part for pressure_gradient = "trapezoidal", see below)
+  I    a^n = M_L^-1 (-K V^n - G p^n) / rho  (= (g - Pi)^n / rho); at Dirichlet nodes the
+       material acceleration, extrapolated from the interior where the flow crosses the boundary
+       (boundary_accel.py; all of it along the path, also for pressure_gradient = "trapezoidal")
   II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS);
        by default V and a are extrapolated to t^{n+1/2} (V^n + e (V^n - V^{n-1}), e = 1/2)
   III  the particle increments v_p - V^n(x_p) are projected to the nodes:  dV^

@@ -279,13 +279,19 @@ def test_exact_continuation_trapezoidal(base):
 
 
 def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
-    """A case written before mesh.max_cells, initial.pressure and solver.viscous existed still
-    matches the same case now (the absent keys count as their defaults)."""
+    """A case written before mesh.max_cells and initial.pressure existed still matches the same
+    case now (the absent keys count as their defaults); one written before solver.viscous and
+    solver.boundary_acceleration ran with the behaviour of then ("path", "time_derivative"), so
+    today's defaults differ from it and the restart is refused, naming both keys."""
     from pfem2mpi.checkpoint import case_differences
     from pfem2mpi.config import load_case
     new = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"))
     old = json.loads(json.dumps(new))
-    del old["mesh"]["max_cells"], old["initial"]["pressure"], old["solver"]["viscous"]
+    del old["mesh"]["max_cells"], old["initial"]["pressure"]
     assert case_differences(old, new) == []
-    new["solver"]["viscous"] = "mesh"                  # a changed value still counts
-    assert case_differences(old, new) == ["solver.viscous: 'with_pressure' in the checkpoint, 'mesh' now"]
+    del old["solver"]["viscous"], old["solver"]["boundary_acceleration"]
+    assert case_differences(old, new) == [
+        "solver.boundary_acceleration: 'time_derivative' in the checkpoint, 'extrapolated' now",
+        "solver.viscous: 'path' in the checkpoint, 'with_pressure' now"]
+    new["solver"]["viscous"], new["solver"]["boundary_acceleration"] = "path", "time_derivative"
+    assert case_differences(old, new) == []
