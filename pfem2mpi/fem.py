@@ -131,11 +131,12 @@ class Assembled:
     def __init__(self, mesh, csr, rbs, cbs):
         self.mesh, self.csr, self.rbs, self.cbs = mesh, csr, rbs, cbs
 
-    def eliminate(self, fixed_rows, fixed_cols):
+    def eliminate(self, fixed_rows, fixed_cols, lift=True):
         """Split for Dirichlet conditions given as boolean masks over local dofs.
 
         Returns (A, lift): A has the fixed rows and columns removed and 1 on their diagonal;
-        lift holds the free-row, fixed-column entries, so that A x = b - lift x_fixed.
+        lift holds the free-row, fixed-column entries, so that A x = b - lift x_fixed (None
+        when lift=False: not built).
         """
         coo = self.csr.tocoo()
         fr, fc = fixed_rows[coo.row], fixed_cols[coo.col]
@@ -150,7 +151,7 @@ class Assembled:
             csr = sp.csr_matrix((v, (r, c)), shape=self.csr.shape)
             csr.sum_duplicates()
             return Assembled(self.mesh, csr, self.rbs, self.cbs)
-        return part(~fr & ~fc, diag), part(~fr & fc)
+        return part(~fr & ~fc, diag), (part(~fr & fc) if lift else None)
 
     def petsc(self, comm):
         """A preallocated, assembled PETSc AIJ matrix in the global (PETSc) numbering."""

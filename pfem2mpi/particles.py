@@ -750,13 +750,12 @@ def _dist(x, y):
 
 
 @njit(cache=True)
-def _backtrack(nodes, node_cell, V, A, A_time, F_dep, dt, courant, max_sub, points, cells, bary,
-               nbr, edge_kind, node_h, out, D):
+def _backtrack(nodes, node_cell, V, A, A_time, dt, courant, max_sub, points, cells, bary, nbr,
+               edge_kind, node_h, out, D):
     """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
     backwards from the node for dt (midpoint sub-steps) and set out[i] = V(x_d) - V(x_i) plus
-    the acceleration A integrated along the path plus F_dep(x_d) (a departure kick: the
-    trapezoidal half of grad p^n), i.e. the increment a particle arriving at the node would have
-    brought.  A path that reaches the domain's boundary before dt (the fluid entered there) stops
+    the acceleration A integrated along the path, i.e. the increment a particle arriving at the
+    node would have brought.  A path that reaches the domain's boundary before dt (the fluid entered there) stops
     at the entry point x_b and takes V(x_b) plus the rest of dt times A_time(x_b), the local rate
     dV_D/dt of the boundary value: before it entered, that fluid did not move through the mesh.
     Returns the number of nodes whose path left this rank's cells (those keep the value already
@@ -823,17 +822,15 @@ def _backtrack(nodes, node_cell, V, A, A_time, F_dep, dt, courant, max_sub, poin
             _interp(A_time, cells, c, lam, acc, D)
             for a in range(d):
                 u[a] += (dt - elapsed) * acc[a]
-        _interp(F_dep, cells, c, lam, acc, D)
         for a in range(d):
-            out[i, a] = u[a] + g[a] + acc[a] - u0[a]
+            out[i, a] = u[a] + g[a] - u0[a]
     return failed
 
 
 def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
-              node_h, out, A_time=None, F_dep=None):
-    """See _backtrack (A_time and F_dep default to zero); returns the number of nodes whose path
-    left this rank's cells."""
+              node_h, out, A_time=None):
+    """See _backtrack (A_time defaults to zero); returns the number of nodes whose path left
+    this rank's cells."""
     A_time = np.zeros_like(V) if A_time is None else A_time
-    F_dep = np.zeros_like(V) if F_dep is None else F_dep
-    return _backtrack(nodes, node_cell, V, A, A_time, F_dep, dt, courant, max_sub, points, cells,
-                      bary, nbr, edge_kind, node_h, out, _dim(points))
+    return _backtrack(nodes, node_cell, V, A, A_time, dt, courant, max_sub, points, cells, bary,
+                      nbr, edge_kind, node_h, out, _dim(points))

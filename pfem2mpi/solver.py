@@ -158,7 +158,7 @@ def build_operators(mesh, bc, case, dt):
     S_Pi = assembled(lambda sl: fem.element_stab_projection(area[sl], grad[sl], tau[sl]), 1, d).petsc(comm)
 
     vfix = bc.vel_dof_mask(len(mesh.points), d)
-    Av, _ = assembled(vel, d, d).eliminate(vfix, vfix)   # no lift, no M: see Solver.viscous
+    Av, _ = assembled(vel, d, d).eliminate(vfix, vfix, lift=False)   # no M: Solver.viscous
     pfix = bc.p_mask(len(mesh.points))
     Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
@@ -311,7 +311,7 @@ class Solver:
         self.a_interior = Nodal(mesh, d)     # what the particles integrate, all shares together
         self.A_time = np.zeros((len(mesh.points), d))   # dV_D/dt at velocity nodes, 0 elsewhere
         self.rhs_p = self.ops.C.createVecLeft()
-        self.fix_v = self.ops.K.createVecLeft()
+        self.K_dV = self.ops.K.createVecLeft()
         self.y_free = self.ops.A_v.createVecRight()
         self.fix_p = self.ops.C.createVecLeft()
         self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
@@ -464,15 +464,18 @@ class Solver:
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
                 split = share * self.split.a
             # nodes no particle reached: a virtual particle traced back along the streamline,
-            # with the departure half of grad p^n where it departs
+            # integrating all of the acceleration along its path (also the share the real
+            # particles get as trapezoidal halves; Kovasznay flow, h = 0.025, max CFL 5.2 /
+            # 10.4: L2 1.89e-3 / 7.08e-3 -> 8.3e-4 / 1.6e-3 against the halves at the node)
+            A_path = As - (self.grad_free * split) / rho if trapezoid else As
             self.counters.backtrack_failed += P.backtrack(
-                empty, self.node_cell, Vs, As, dt, self.pc["substep_courant"],
+                empty, self.node_cell, Vs, A_path, dt, self.pc["substep_courant"],
                 self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                bc.edge_kind, self.node_h, self.dVhh.a, A_time=self.A_time,
-                F_dep=-(self.w_departure * dt / rho) * self.grad_free * split if trapezoid else None)
-            if trapezoid:               # the arrival half of grad p^n, at the nodes
-                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * split
+                bc.edge_kind, self.node_h, self.dVhh.a, A_time=self.A_time)
+            if trapezoid:               # the arrival half of grad p^n, at the nodes (VII hands it
+                self.arrival_kick[:] = -(self.w_arrival * dt / rho) * split   # to the particles)
                 self.dVhh.a[:] += self.arrival_kick
+                self.dVhh.a[empty] -= self.arrival_kick[empty]
             # at velocity-boundary nodes the increment is known; the projection's value there
             # (a fit over a one-sided shadow region) reached the interior through the mass
             # matrix of IV and the particle correction VII (Kovasznay flow, h = 0.05: single
@@ -500,8 +503,8 @@ class Solver:
                 y[:] = self.dVhh.own.ravel()
                 y[self.vdof_own] = 0.0
             ops.A_v.mult(self.y_free, self.rhs_v)
-            ops.K.mult(self.dVhh.vec, self.fix_v)
-            self.rhs_v.axpy(-ops.c_vel, self.fix_v)
+            ops.K.mult(self.dVhh.vec, self.K_dV)
+            self.rhs_v.axpy(-ops.c_vel, self.K_dV)
             if not self.viscous_on_path:          # the viscous force of V^n on the mesh
                 self.rhs_v.axpy(-dt, self.KV)
             with self.rhs_v as r:
