@@ -2,8 +2,8 @@
 which the fluid both enters and leaves: the errors and orders reached.
 
 Measured (2 ranks, dt = 2 h / U_max, max CFL 2.4-2.6, the defaults), relative L2 velocity
-error: Kovasznay h = 0.1: 7.38e-3, h = 0.05: 1.84e-3 (order 2.00); the rms error within four
-cells of the boundary 1.4-2.8 times the rest.  Before velocity-boundary nodes took the material
+error: Kovasznay h = 0.1: 7.29e-3, h = 0.05: 1.73e-3 (order 2.08); the rms error within four
+cells of the boundary 1.4-2.6 times the rest.  Before velocity-boundary nodes took the material
 acceleration (boundary_accel.py; solver.boundary_acceleration = "time_derivative"): 1.56e-2,
 4.34e-3 (order 1.85), 2.7-3.1 times.  Before they took their known increment (solver.py, stage
 III): 2.73e-2, 3.18e-2, with single nodes next to the boundary off by 0.77.
@@ -30,28 +30,29 @@ def kovasznay(tmp_path_factory):
 def test_kovasznay_errors_and_order(kovasznay):
     a, b = kovasznay[0.1], kovasznay[0.05]
     assert 2.0 < b["cfl_max"] < 3.0
-    assert a["l2"] < 0.008 and b["l2"] < 0.002              # measured 0.00738, 0.00184
+    assert a["l2"] < 0.008 and b["l2"] < 0.0019             # measured 0.00729, 0.00173
     order = verify.math.log(a["l2"] / b["l2"]) / verify.math.log(2.0)
-    assert order > 1.95                                      # measured 2.00
-    assert b["max"] < 0.018                                  # measured 0.0170 (was 0.77)
+    assert order > 1.95                                      # measured 2.08
+    assert b["max"] < 0.016                                  # measured 0.0151 (was 0.77)
 
 
 @pytest.mark.mpi
 def test_kovasznay_error_next_to_the_boundary_is_of_the_interior_order(kovasznay):
     b = kovasznay[0.05]
-    assert b["rms_boundary"] < 3.0 * b["rms_interior"]       # measured 2.81 (was 6.1)
+    assert b["rms_boundary"] < 3.0 * b["rms_interior"]       # measured 2.62 (was 6.1)
 
 
 @pytest.mark.mpi
 @pytest.mark.slow
 def test_kovasznay_at_max_cfl_10_with_a_large_viscous_number(tmp_path):
-    """h = 0.0125, max CFL 10.5, nu dt / h^2 = 6.2: the viscous force split like grad p^n keeps
-    the error at 1.59e-3 (2.04e-3 with the boundary rule "time_derivative"); the paper's path
-    integral of K V^n (solver.viscous = "path") gave 1.13e-2 here.  At max CFL 1.3: 1.28e-4."""
+    """h = 0.0125, max CFL 10.5, nu dt / h^2 = 6.2: 2.95e-4, 2.3 times the error at max CFL 1.3
+    (1.28e-4).  With the empty nodes taking the trapezoidal halves at the node: 1.59e-3; with
+    the boundary rule "time_derivative" too: 2.04e-3; the paper's path integral of K V^n
+    (solver.viscous = "path") before that: 1.13e-2."""
     r = verify.run_one("kovasznay", 0.0125, 8.0, 2, str(tmp_path), [],
                        {"PFEM2MPI_CACHE": str(tmp_path / "cache")})
     assert 10.0 < r["cfl_max"] < 11.0                        # measured 10.47
-    assert r["l2"] < 1.8e-3                                  # measured 1.59e-3
+    assert r["l2"] < 3.3e-4                                  # measured 2.95e-4
 
 
 @pytest.mark.mpi
