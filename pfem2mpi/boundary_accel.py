@@ -38,7 +38,8 @@ class BoundaryAcceleration:
         cells = mesh.cells
         n = cells.shape[1]
         # (k, j): k indexes vel_nodes (owned), j a node off the velocity boundary in a common cell
-        pairs = np.concatenate([np.stack([cells[:, i], cells[:, j]], 1)
+        touch = cells[(index[cells] >= 0).any(axis=1)]         # the cells at the boundary
+        pairs = np.concatenate([np.stack([touch[:, i], touch[:, j]], 1)
                                 for i in range(n) for j in range(n) if i != j])
         keep = (index[pairs[:, 0]] >= 0) & (index[pairs[:, 1]] < 0)
         pairs = np.unique(pairs[keep], axis=0)
