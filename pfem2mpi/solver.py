@@ -390,14 +390,16 @@ class Solver:
                 self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
                 if self.split is not self.Pi:         # what the trapezoidal halves split
                     self.split.own[:] = (self.Pi.own + kv) / ml
-                on_path = 0.0 if self.viscous_rule == "mesh" else 1.0
-                self.a_interior.own[:] = -(on_path * kv + self.Pi.own) / (rho * ml)
+                if self.boundary_accel.mode == "extrapolated":
+                    on_path = 0.0 if self.viscous_rule == "mesh" else 1.0
+                    self.a_interior.own[:] = -(on_path * kv + self.Pi.own) / (rho * ml)
             self.Pi.own[:] /= ml
             self.Pi.update()
             if self.split is not self.Pi:
                 self.split.update()
             # velocity-boundary nodes: the material acceleration (boundary_accel.py)
-            self.a_interior.update()
+            if self.boundary_accel.mode == "extrapolated":   # the same on every rank
+                self.a_interior.update()
             vn = bc.vel_nodes
             self.A.a[vn[self.vn_own]] = self.boundary_accel(self.a_interior.a, VD0, VD1, dt)[self.vn_own]
             self.A.update()
@@ -467,7 +469,7 @@ class Solver:
             # integrating all of the acceleration along its path (also the share the real
             # particles get as trapezoidal halves; Kovasznay flow, h = 0.025, max CFL 5.2 /
             # 10.4: L2 1.89e-3 / 7.08e-3 -> 8.3e-4 / 1.6e-3 against the halves at the node)
-            A_path = As - (self.grad_free * split) / rho if trapezoid else As
+            A_path = As - (self.grad_free * split) / rho if trapezoid and len(empty) else As
             self.counters.backtrack_failed += P.backtrack(
                 empty, self.node_cell, Vs, A_path, dt, self.pc["substep_courant"],
                 self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,

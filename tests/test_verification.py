@@ -8,6 +8,7 @@ acceleration (boundary_accel.py; solver.boundary_acceleration = "time_derivative
 4.34e-3 (order 1.85), 2.7-3.1 times.  Before they took their known increment (solver.py, stage
 III): 2.73e-2, 3.18e-2, with single nodes next to the boundary off by 0.77.
 """
+import json
 import os
 import sys
 
@@ -66,3 +67,35 @@ def test_taylor_green_vortex_carried_through_the_boundary(tmp_path):
     assert 1.0 < r1["cfl_max"] < 1.3 and 0.5 < r2["cfl_max"] < 0.65
     assert r1["l2"] < 0.022 and r2["l2"] < 0.0105            # measured 0.0207, 0.00984
     assert r1["rms_boundary"] < 3.0 * r1["rms_interior"]     # measured 0.62
+
+
+@pytest.mark.mpi
+def test_flow_through_velocity_boundaries_agrees_across_rank_counts(tmp_path):
+    """Kovasznay flow on h = 0.05 at max CFL about 5 for 20 steps on 1, 2 and 3 ranks: every
+    boundary rule of 2026-12-17 is active (the extrapolated acceleration where the flow crosses
+    the sides, the data's along the top and bottom, nodes no particle reaches traced back to
+    where the fluid entered, particles held where it leaves, the trapezoidal halves of the
+    blend), and the fields agree to round-off (the rank-agreement tests of test_mpi.py use
+    DFG, whose only crossed velocity boundary is the inlet)."""
+    import numpy as np
+    from conftest import mpirun
+    from pfem2mpi.io import read_fields
+    sol = verify.SOLUTIONS["kovasznay"]
+    case = tmp_path / "kovasznay.toml"
+    case.write_text(verify.case_text(sol, 0.05, 4.0 * 0.05 / sol["umax"]))
+    env = {"PFEM2MPI_CACHE": str(tmp_path / "cache")}
+    runs = {}
+    for n in (1, 2, 3):
+        d = tmp_path / f"n{n}"
+        r = mpirun(n, [str(case), "--out", str(d), "--steps", "20", "--quiet"], env=env)
+        assert r.returncode == 0, r.stderr[-3000:]
+        runs[n] = (read_fields(d), json.loads((d / "summary.json").read_text()))
+    a, sa = runs[1]
+    assert a["step"] == 20 and 4.5 < sa["cfl_max"] < 5.5  # measured 4.93
+    assert sa["empty_node_projections"] > 100            # the band at the inflow: measured 1660
+    for n in (2, 3):
+        b, sb = runs[n]
+        for k in ("velocity", "pressure"):
+            assert np.abs(a[k] - b[k]).max() <= 1e-10 * np.abs(a[k]).max(), (n, k)  # 1e-15, 3e-14
+        assert sb["particles"] == sa["particles"]
+        assert sb["empty_node_projections"] == sa["empty_node_projections"]
