@@ -92,11 +92,12 @@ def test_viscous_force_split_holds_a_steady_flow_at_a_large_viscous_number(tmp_p
     at the cylinder (h = 0.004).  The path integral of K V^n (solver.viscous = "path") grows
     grid waves there (measured: max CFL 5.05 -> 6.6 from t ~ 4, c_D amplitude over [7, 8]
     0.26); the default splits K V^n like grad p^n and stays steady, at the c_D of half the
-    step (8.4407 at dt 0.02, where both rules are steady; measured 2026-12-17)."""
+    step (8.4329 at dt 0.02, where both rules are steady; measured 2026-12-17 with today's
+    boundary rules, 8.4407 before them)."""
     big = _dfg_2d1(tmp_path, "dt04", "time.dt=0.04")
     f = big["forces"]["cylinder"]
     print(f"dt 0.04: max CFL {big['cfl_max']:.3f}, c_D {f['cd_mean']:.4f} +- {f['cd_amplitude']:.2e}")
     assert big["cfl_max"] < 5.3                 # measured 5.19 (the first steps)
-    assert f["cd_amplitude"] < 0.005            # measured 6.4e-4
-    assert f["cl_amplitude"] < 0.005            # measured 3.1e-4
-    assert abs(f["cd_mean"] / 8.4407 - 1) < 0.01  # measured 8.4421
+    assert f["cd_amplitude"] < 0.005            # measured 5.8e-4
+    assert f["cl_amplitude"] < 0.005            # measured 2.2e-4
+    assert abs(f["cd_mean"] / 8.4329 - 1) < 0.005  # measured 8.4344
