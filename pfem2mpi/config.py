@@ -62,6 +62,10 @@ SCHEMA = {
                                             # the path with its weight, the trapezoidal halves
                                             # with the rest), "path" (the paper: all in a^n
                                             # along the streamlines) or "mesh" (in step IV)
+        "viscous_time": (str, "first_order"),  # time level of the explicit K V the particles
+                                            # integrate: "centred" (at t^{n+1/2-theta}, so that
+                                            # with IV's implicit part the step's viscous force is
+                                            # at t^{n+1/2}) or "first_order" (K V^n; see solver.py)
         "boundary_acceleration": (str, "extrapolated"),  # at velocity-boundary nodes:
                                             # "extrapolated" (the material acceleration where
                                             # the flow crosses, from the interior; see
@@ -234,6 +238,9 @@ def validate(raw, source="<case>"):
         raise CaseError(f"{source}: solver.boundary_acceleration = "
                         f"{case['solver']['boundary_acceleration']!r}: expected 'extrapolated' or "
                         "'time_derivative'")
+    if case["solver"]["viscous_time"] not in ("centred", "first_order"):
+        raise CaseError(f"{source}: solver.viscous_time = {case['solver']['viscous_time']!r}: "
+                        "expected 'centred' or 'first_order'")
     if case["solver"]["viscous"] not in ("with_pressure", "path", "mesh"):
         raise CaseError(f"{source}: solver.viscous = {case['solver']['viscous']!r}: "
                         "expected 'with_pressure', 'path' or 'mesh'")

@@ -305,6 +305,15 @@ class Solver:
         self.KV = self.ops.K.createVecLeft()
         self.viscous_rule = case["solver"]["viscous"]
         self.viscous_on_path = self.viscous_rule != "mesh"
+        # "centred": the explicit viscous force at t^n + ev, ev = 1/2 - theta_v, which IV's
+        # theta_v dt K (V~ - V^n) moves to t^{n+1/2} (see viscous_time in the docstring)
+        self.centred = case["solver"]["viscous_time"] == "centred"
+        self.viscous_lead = 0.5 - case["solver"]["theta_viscous"]
+        if self.centred:
+            self.V_change = Nodal(mesh, d)       # V^n - V^{n-1}
+            self.KdV_old = self.ops.K.createVecLeft()
+            self.A_shift = Nodal(mesh, d)
+        self.centre_now = False
         # M_L^-1 G p^n, with M_L^-1 K V^n where the viscous force follows grad p^n's split
         self.split = Nodal(mesh, d) if self.viscous_rule == "with_pressure" else self.Pi
         self.boundary_accel = BoundaryAcceleration(mesh, self.bc, case["solver"]["boundary_acceleration"])
@@ -378,6 +387,12 @@ class Solver:
         with self.timer("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
             ops.K.mult(s.V.vec, self.KV)                      # K V
+            centre = self.centred and s.V_prev is not None
+            if centre:                                        # K (V^n - V^{n-1})
+                self.V_change.a[:] = s.V.a - s.V_prev
+                ops.K.mult(self.V_change.vec, self.KdV_old)
+            ev = self.viscous_lead if centre else 0.0         # explicit K V at t^n + ev
+            self.centre_now = centre
             if self.blend:          # p^n along the path with the weight alpha of each node
                 self.path_weight(Vs)
                 w = self.node_alpha[:mesh.n_own_nodes, None]
@@ -390,6 +405,15 @@ class Solver:
                 self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
                 if self.split is not self.Pi:         # what the trapezoidal halves split
                     self.split.own[:] = (self.Pi.own + kv) / ml
+                if centre:
+                    with self.KdV_old as kdo:
+                        kdo = kdo.reshape(-1, mesh.dim)
+                        if self.split is not self.Pi:
+                            self.split.own[:] += ev * kdo / ml
+                        # the path share: A^n extrapolated by e below; moved to t^n + ev
+                        self.A_shift.own[:] = -((ev - (e if extrapolate else 0.0)) * wv * kdo) / (rho * ml)
+                    self.A_shift.own[self.bc.vel_nodes[self.vn_own]] = 0.0
+                    self.A_shift.update()
                 if self.boundary_accel.mode == "extrapolated":
                     on_path = 0.0 if self.viscous_rule == "mesh" else 1.0
                     self.a_interior.own[:] = -(on_path * kv + self.Pi.own) / (rho * ml)
@@ -405,6 +429,8 @@ class Solver:
             self.A.update()
             self.A_time[vn] = (VD1 - VD0) / dt
         As = (1.0 + e) * self.A.a - e * s.A_prev if extrapolate else self.A.a
+        if centre and self.viscous_on_path:
+            As = As + self.A_shift.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
         return Vs, As
 
@@ -509,6 +535,8 @@ class Solver:
             self.rhs_v.axpy(-ops.c_vel, self.K_dV)
             if not self.viscous_on_path:          # the viscous force of V^n on the mesh
                 self.rhs_v.axpy(-dt, self.KV)
+                if self.centre_now:
+                    self.rhs_v.axpy(-dt * self.viscous_lead, self.KdV_old)   # at t^n + ev
             with self.rhs_v as r:
                 r[self.vdof_own] = fixv.own.ravel()[self.vdof_own]
             ops.ksp_v.solve(self.rhs_v, self.dV.vec)
