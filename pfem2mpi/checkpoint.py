@@ -37,7 +37,8 @@ MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.p
               "forces.average_from", "forces.smooth_time"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
 # keys added with a new default behaviour: a checkpoint written before them ran with this one
-ABSENT_MEANS = {"solver.viscous": "path", "solver.boundary_acceleration": "time_derivative"}
+ABSENT_MEANS = {"solver.viscous": "path", "solver.boundary_acceleration": "time_derivative",
+                "solver.viscous_time": "first_order"}
 
 
 class CheckpointError(CaseError):

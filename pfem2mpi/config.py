@@ -62,7 +62,7 @@ SCHEMA = {
                                             # the path with its weight, the trapezoidal halves
                                             # with the rest), "path" (the paper: all in a^n
                                             # along the streamlines) or "mesh" (in step IV)
-        "viscous_time": (str, "first_order"),  # time level of the explicit K V the particles
+        "viscous_time": (str, "centred"),       # time level of the explicit K V the particles
                                             # integrate: "centred" (at t^{n+1/2-theta}, so that
                                             # with IV's implicit part the step's viscous force is
                                             # at t^{n+1/2}) or "first_order" (K V^n; see solver.py)

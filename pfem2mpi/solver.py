@@ -64,6 +64,18 @@ blows up with cylinder_size 0.001.  "with_pressure" (default) splits K V^n like 
 (blend: the node's path weight alpha along the path, 1 - alpha in the trapezoidal halves),
 with the trapezoid's |g| <= 1: stable there, and on Kovasznay flow (h = 0.0125, max CFL 10.5)
 L2 2.0e-3 against 1.13e-2 with "path"; "mesh" puts -dt K V^n in IV (g = S / (1 + b)).
+The time level of the viscous force (solver.viscous_time): the particles integrate K V^n
+(along the path at t^n + e, extrapolated with the streamlines; at t^n in the trapezoidal halves
+and on the mesh) and IV adds theta_v dt K (V~ - V^n), so with theta_v = 1 the step's viscous
+force sits at about t^{n+1}: first order in time.  "centred" gives the explicit part
+K V at t^n + 1/2 - theta_v instead (for theta_v = 1 the mean of K V^n and K V^{n-1}), so that
+the step's viscous force is at t^{n+1/2} + O(dt^2) while IV keeps the implicit damping
+(a pure diffusion mode: |g|^2 -> 1/2 as nu dt k^2 grows).  Correcting IV's implicit part by
+the Eulerian change V^n - V^{n-1} instead (tried) is unstable: an advected mode changes a
+node by O(1) per step at CFL 1 (Kovasznay h = 0.025 at max CFL 1.6: L2 0.53).  Measured on
+Taylor-Green, h = 0.025, max CFL 0.55 / 1.1 / 2.2 / 4.3: 4.05e-3 / 8.39e-3 / 1.80e-2 / 3.27e-2
+-> 1.35e-3 / 2.03e-3 / 5.48e-3 / 1.38e-2; at max CFL 2 over h = 0.1 .. 0.0125 orders
+1.93 / 2.20 / 2.26 (were 1.4 / 1.3 / 1.1).  A steady flow does not see it.
 The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
 MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """

@@ -281,17 +281,20 @@ def test_exact_continuation_trapezoidal(base):
 def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     """A case written before mesh.max_cells and initial.pressure existed still matches the same
     case now (the absent keys count as their defaults); one written before solver.viscous and
-    solver.boundary_acceleration ran with the behaviour of then ("path", "time_derivative"), so
-    today's defaults differ from it and the restart is refused, naming both keys."""
+    solver.boundary_acceleration and solver.viscous_time ran with the behaviour of then ("path",
+    "time_derivative", "first_order"), so today's defaults differ from it and the restart is
+    refused, naming the keys."""
     from pfem2mpi.checkpoint import case_differences
     from pfem2mpi.config import load_case
     new = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"))
     old = json.loads(json.dumps(new))
     del old["mesh"]["max_cells"], old["initial"]["pressure"]
     assert case_differences(old, new) == []
-    del old["solver"]["viscous"], old["solver"]["boundary_acceleration"]
+    del old["solver"]["viscous"], old["solver"]["boundary_acceleration"], old["solver"]["viscous_time"]
     assert case_differences(old, new) == [
         "solver.boundary_acceleration: 'time_derivative' in the checkpoint, 'extrapolated' now",
-        "solver.viscous: 'path' in the checkpoint, 'with_pressure' now"]
+        "solver.viscous: 'path' in the checkpoint, 'with_pressure' now",
+        "solver.viscous_time: 'first_order' in the checkpoint, 'centred' now"]
     new["solver"]["viscous"], new["solver"]["boundary_acceleration"] = "path", "time_derivative"
+    new["solver"]["viscous_time"] = "first_order"
     assert case_differences(old, new) == []

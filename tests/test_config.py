@@ -70,6 +70,8 @@ def test_override_and_defaults(tmp_path):
     (["solver.viscous='both'"], "solver.viscous = 'both': expected 'with_pressure', 'path' or 'mesh'"),
     (["solver.boundary_acceleration='exact'"],
      "solver.boundary_acceleration = 'exact': expected 'extrapolated' or 'time_derivative'"),
+    (["solver.viscous_time='second'"],
+     "solver.viscous_time = 'second': expected 'centred' or 'first_order'"),
     (["solver.blend_cfl=[4.0, 2.0]"], "solver.blend_cfl = [4.0, 2.0]: expected two CFL numbers"),
     (["initial.pressure='x.real'"], "initial.pressure = 'x.real': 'x.real' (Attribute)"),
     (["initial.pressure=true"], "initial.pressure = True: expected a number or an expression"),

@@ -56,17 +56,35 @@ def test_kovasznay_at_max_cfl_10_with_a_large_viscous_number(tmp_path):
     assert r["l2"] < 3.3e-4                                  # measured 2.95e-4
 
 
+@pytest.fixture(scope="module")
+def taylor_green(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("verify_tg"))
+    env = {"PFEM2MPI_CACHE": os.path.join(out, "cache")}
+    return {(h, c): verify.run_one("taylor_green", h, c, 2, out, [], env)
+            for h, c in ((0.1, 2.0), (0.05, 2.0), (0.05, 1.0), (0.05, 0.5))}
+
+
 @pytest.mark.mpi
-def test_taylor_green_vortex_carried_through_the_boundary(tmp_path):
-    """h = 0.05 at max CFL 1.2 and 0.6: the error falls with dt (measured 2.07e-2, 9.84e-3:
-    first order in dt, the time error of theta = 1; with the boundary rule of before,
-    "time_derivative", it fell more slowly as dt shrank and rose at h = 0.025: 7.3e-3 at max
-    CFL 1.1, 9.1e-3 at 0.55, where the default gives 8.4e-3 and 4.1e-3)."""
-    env = {"PFEM2MPI_CACHE": str(tmp_path / "cache")}
-    r1, r2 = (verify.run_one("taylor_green", 0.05, c, 2, str(tmp_path), [], env) for c in (1.0, 0.5))
+def test_taylor_green_vortex_carried_through_the_boundary(taylor_green):
+    """h = 0.05 at max CFL 1.2 and 0.6 (measured 9.20e-3, 4.74e-3; with the viscous force of
+    before, solver.viscous_time = "first_order": 2.07e-2, 9.84e-3)."""
+    r1, r2 = taylor_green[0.05, 1.0], taylor_green[0.05, 0.5]
     assert 1.0 < r1["cfl_max"] < 1.3 and 0.5 < r2["cfl_max"] < 0.65
-    assert r1["l2"] < 0.022 and r2["l2"] < 0.0105            # measured 0.0207, 0.00984
-    assert r1["rms_boundary"] < 3.0 * r1["rms_interior"]     # measured 0.62
+    assert r1["l2"] < 0.0097 and r2["l2"] < 0.005            # measured 0.00920, 0.00474
+    assert r1["rms_boundary"] < 3.0 * r1["rms_interior"]     # measured 0.81
+
+
+@pytest.mark.mpi
+def test_taylor_green_is_second_order_in_space_and_time(taylor_green):
+    """At max CFL 2.3 from h = 0.1 to 0.05: order 1.93 (first_order viscous time: 1.37).  On
+    h = 0.05 against dt (max CFL 2.3 / 1.2 / 0.6): the error's change from one dt to the next
+    falls by 3.6 as dt halves, time order 1.85 over a spatial floor of about 3e-3 (first_order:
+    2.2, i.e. order 1.1)."""
+    import math
+    a, b = taylor_green[0.1, 2.0], taylor_green[0.05, 2.0]
+    assert math.log(a["l2"] / b["l2"]) / math.log(2.0) > 1.85    # measured 1.93
+    e2, e1, e05 = (taylor_green[0.05, c]["l2"] for c in (2.0, 1.0, 0.5))
+    assert math.log((e2 - e1) / (e1 - e05)) / math.log(2.0) > 1.7  # measured 1.85
 
 
 @pytest.mark.mpi
