@@ -392,59 +392,65 @@ class Solver:
     def acceleration(self, s, VD0, VD1):
         """I: the nodal acceleration A and the projected pressure gradient Pi = M_L^-1 G p^n;
         returns the fields the particles follow: V^n and a^n, or extrapolated to t^{n+1/2}."""
-        mesh, ops, bc, dt, rho = self.mesh, self.ops, self.bc, self.dt, self.rho
+        mesh, ops, bc, dt = self.mesh, self.ops, self.bc, self.dt
         e = self.extrapolation
         extrapolate = e and s.V_prev is not None
         Vs = (1.0 + e) * s.V.a - e * s.V_prev if extrapolate else s.V.a
         with self.timer("I_acceleration"):
             ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
             ops.K.mult(s.V.vec, self.KV)                      # K V
-            centre = self.centred and s.V_prev is not None
-            if centre:                                        # K (V^n - V^{n-1})
+            self.centre_now = self.centred and s.V_prev is not None
+            if self.centre_now:                               # K (V^n - V^{n-1})
                 self.V_change.a[:] = s.V.a - s.V_prev
                 ops.K.mult(self.V_change.vec, self.KdV_old)
-            ev = self.viscous_lead if centre else 0.0         # explicit K V at t^n + ev
-            self.centre_now = centre
             if self.blend:          # p^n along the path with the weight alpha of each node
                 self.path_weight(Vs)
                 w = self.node_alpha[:mesh.n_own_nodes, None]
             else:                   # p^n along the path or not
                 w = 1.0 if self.pressure_gradient == "path" else 0.0
             wv = {"path": 1.0, "mesh": 0.0}.get(self.viscous_rule, w)  # K V^n: with p^n's weight
-            ml = ops.ml[:, None]
-            with self.KV as kv:
-                kv = kv.reshape(-1, mesh.dim)
-                self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
-                if self.split is not self.Pi:         # what the trapezoidal halves split
-                    self.split.own[:] = (self.Pi.own + kv) / ml
-                if centre:
-                    with self.KdV_old as kdo:
-                        kdo = kdo.reshape(-1, mesh.dim)
-                        if self.split is not self.Pi:
-                            self.split.own[:] += ev * kdo / ml
-                        # the path share: A^n extrapolated by e below; moved to t^n + ev
-                        self.A_shift.own[:] = -((ev - (e if extrapolate else 0.0)) * wv * kdo) / (rho * ml)
-                    self.A_shift.own[self.bc.vel_nodes[self.vn_own]] = 0.0
-                    self.A_shift.update()
-                if self.boundary_accel.mode == "extrapolated":
-                    on_path = 0.0 if self.viscous_rule == "mesh" else 1.0
-                    self.a_interior.own[:] = -(on_path * kv + self.Pi.own) / (rho * ml)
-            self.Pi.own[:] /= ml
-            self.Pi.update()
-            if self.split is not self.Pi:
-                self.split.update()
+            self.interior_accelerations(w, wv, e if extrapolate else 0.0)
             # velocity-boundary nodes: the material acceleration (boundary_accel.py)
-            if self.boundary_accel.mode == "extrapolated":   # the same on every rank
-                self.a_interior.update()
             vn = bc.vel_nodes
             self.A.a[vn[self.vn_own]] = self.boundary_accel(self.a_interior.a, VD0, VD1, dt)[self.vn_own]
             self.A.update()
             self.A_time[vn] = (VD1 - VD0) / dt
         As = (1.0 + e) * self.A.a - e * s.A_prev if extrapolate else self.A.a
-        if centre and self.viscous_on_path:
+        if self.centre_now and self.viscous_on_path:
             As = As + self.A_shift.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
         return Vs, As
+
+    def interior_accelerations(self, w, wv, e_used):
+        """From K V^n (self.KV) and G p^n (self.Pi, divided by M_L here): A's interior rows (the
+        path shares w of grad p^n and wv of K V^n), the trapezoidal halves' field `split`, the
+        interior acceleration for boundary_accel.py and, with viscous_time = "centred", the
+        path share's shift A_shift from t^n + e_used to t^n + ev (ghosts updated)."""
+        mesh, rho, d = self.mesh, self.rho, self.mesh.dim
+        ml = self.ops.ml[:, None]
+        ev = self.viscous_lead               # explicit K V at t^n + ev ("centred")
+        with self.KV as kv:
+            kv = kv.reshape(-1, d)
+            self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
+            if self.split is not self.Pi:         # what the trapezoidal halves split
+                self.split.own[:] = (self.Pi.own + kv) / ml
+            if self.centre_now:
+                with self.KdV_old as kdo:
+                    kdo = kdo.reshape(-1, d)
+                    if self.split is not self.Pi:
+                        self.split.own[:] += ev * kdo / ml
+                    self.A_shift.own[:] = -((ev - e_used) * wv * kdo) / (rho * ml)
+                self.A_shift.own[self.bc.vel_nodes[self.vn_own]] = 0.0
+                self.A_shift.update()
+            if self.boundary_accel.mode == "extrapolated":
+                on_path = 0.0 if self.viscous_rule == "mesh" else 1.0
+                self.a_interior.own[:] = -(on_path * kv + self.Pi.own) / (rho * ml)
+        self.Pi.own[:] /= ml
+        self.Pi.update()
+        if self.split is not self.Pi:
+            self.split.update()
+        if self.boundary_accel.mode == "extrapolated":   # the same on every rank
+            self.a_interior.update()
 
     def streamlines(self, s, Vs, As):
         """II: (trapezoidal: the departure half of grad p^n first) the particles follow Vs with
