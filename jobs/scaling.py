@@ -12,6 +12,12 @@
     .venv/bin/python jobs/scaling.py strong cases/cylinder_re1000.toml --ranks 1 2 --steps 200 \
         --restart results/cylinder_re1000/checkpoints/ckpt_00004000.h5
 
+    # cost against the mesh on fixed ranks: every size key (and dt, for the same CFL) divided by
+    # sqrt(factor), so the nodes grow about as the factor; s per step per node against the first
+    .venv/bin/python jobs/scaling.py mesh cases/dfg_2d2.toml --ranks 2 --factors 1 4 16 22 \
+        --steps 20 --scale mesh.params.size --scale mesh.params.cylinder_size \
+        --scale mesh.params.wake_size --scale time.dt
+
     # on a cluster, inside one allocation (see jobs/slurm.sh for single runs)
     .venv/bin/python jobs/scaling.py strong CASE --ranks 1 2 4 8 16 --launcher "srun -n {n}"
 
@@ -68,7 +74,7 @@ def scaled_value(case_path, overrides, key, factor):
     return f"{key}={node * factor!r}"
 
 
-def run_one(args, n, out):
+def run_one(args, n, out, factor=None):
     launcher = shlex.split(args.launcher.format(n=n))
     if args.oversubscribe and "mpirun" in launcher[0]:
         launcher.insert(1, "--oversubscribe")
@@ -76,9 +82,10 @@ def run_one(args, n, out):
             "--set", "checkpoint.every=0", "--set", "output.progress_every=100000"]
     for s in args.set:
         sets += ["--set", s]
-    if args.mode == "weak":
+    if args.mode in ("weak", "mesh"):
+        f = n if args.mode == "weak" else factor
         for key in args.scale:
-            sets += ["--set", scaled_value(args.case, args.set, key, n ** -0.5)]
+            sets += ["--set", scaled_value(args.case, args.set, key, f ** -0.5)]
     if args.restart:    # --steps bounds the run, not the case's end time (often the checkpoint's)
         sets += ["--restart", os.path.abspath(args.restart), "--set", "time.end=1e9"]
     cmd = launcher + [sys.executable, "-m", "pfem2mpi", args.case, "--out", out,
@@ -94,10 +101,12 @@ def run_one(args, n, out):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=["strong", "weak"])
+    ap.add_argument("mode", choices=["strong", "weak", "mesh"])
     ap.add_argument("case")
     ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--factors", type=float, nargs="+", default=[1, 4, 16],
+                    help="mesh mode: the size keys are divided by sqrt(factor), on --ranks[0] ranks")
     ap.add_argument("--repeat", type=int, default=1, help="runs per rank count; the fastest counts")
     ap.add_argument("--scale", action="append", default=[],
                     help="weak scaling: a size key divided by sqrt(ranks) (repeatable)")
@@ -110,12 +119,16 @@ def main():
     args, args.petsc = ap.parse_known_args()
     if args.restart and args.mode == "weak":
         ap.error("--restart is for strong scaling (weak scaling changes the mesh)")
-    if args.mode == "weak" and not args.scale:
-        ap.error("weak scaling needs at least one --scale KEY (a mesh size parameter)")
+    if args.mode in ("weak", "mesh") and not args.scale:
+        ap.error(f"{args.mode} needs at least one --scale KEY (a mesh size parameter)")
+    if args.restart and args.mode == "mesh":
+        ap.error("--restart is for strong scaling (the mesh mode changes the mesh)")
     name = os.path.splitext(os.path.basename(args.case))[0]
     out = args.out or os.path.join(ROOT, "results", f"scaling_{args.mode}_{name}")
     os.makedirs(out, exist_ok=True)
 
+    if args.mode == "mesh":
+        return mesh_cost(args, out, name)
     rows = []
     for n in args.ranks:
         best = None
@@ -157,6 +170,44 @@ def main():
         print(f"{key:18s}" + "".join(f"{r[key]:10.4f}" for r in rows) + "   "
               + " ".join(f"{100 * r[f'efficiency_{key}']:5.0f}%" for r in rows[1:]))
     print(f"\n{out}/runs.csv, scaling.png")
+
+
+def mesh_cost(args, out, name):
+    """The mesh mode: seconds per step per node (and per stage) against the mesh, fixed ranks."""
+    n = args.ranks[0]
+    rows = []
+    for f in args.factors:
+        s = run_one(args, n, os.path.join(out, f"f{f:g}"), factor=f)
+        steps = s["steps"] - s.get("first_step", 0)
+        row = {"factor": f, "ranks": n, "cells": s["cells"], "nodes": s["nodes"],
+               "particles": s["particles"], "cfl_max": s["cfl_max"],
+               "s_per_step": s["seconds_per_step"],
+               "us_per_step_per_node": 1e6 * s["seconds_per_step"] / s["nodes"],
+               "peak_rss_mb": max(s["peak_rss_mb"]),
+               "substeps_per_s_per_core": s["substeps_per_second_per_core"]}
+        for st in STAGES:
+            row[st] = 1e6 * s["seconds_per_stage"][st] / steps / s["nodes"]
+        rows.append(row)
+        print(f"  factor {f:g}: {row['nodes']} nodes, {row['s_per_step']:.4f} s/step, "
+              f"{row['us_per_step_per_node']:.2f} us/step/node", flush=True)
+    with open(os.path.join(out, "runs.csv"), "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with open(os.path.join(out, "machine.json"), "w") as fh:
+        json.dump(dict(machine(), mode="mesh", case=args.case, steps=args.steps, ranks=n,
+                       factors=args.factors, scale=args.scale), fh, indent=2)
+    b = rows[0]
+    print(f"\ncost against the mesh, {name}, {n} rank(s), {args.steps} steps "
+          "(microseconds per step per node; stages: max over ranks)")
+    print("| nodes | max CFL | s/step | us/step/node | vs first | peak MB/rank | "
+          + " | ".join(STAGES) + " |")
+    print("|" + "---|" * (6 + len(STAGES)))
+    for r in rows:
+        print(f"| {r['nodes']} | {r['cfl_max']:.2f} | {r['s_per_step']:.4f} | "
+              f"{r['us_per_step_per_node']:.2f} | {r['us_per_step_per_node'] / b['us_per_step_per_node']:.2f} | "
+              f"{r['peak_rss_mb']:.0f} | " + " | ".join(f"{r[st]:.2f}" for st in STAGES) + " |")
+    print(f"\n{out}/runs.csv")
 
 
 def plot(rows, mode, path, name):

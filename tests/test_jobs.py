@@ -42,6 +42,21 @@ def test_weak_scaling_grows_the_mesh(tmp_path):
 
 
 @pytest.mark.mpi
+def test_mesh_cost_grows_the_mesh_on_fixed_ranks(tmp_path):
+    out = tmp_path / "mesh"
+    scaling("mesh", os.path.join(ROOT, "cases", "cavity_re100.toml"), "--ranks", "2",
+            "--factors", "1", "4", "--steps", "2", "--set", "mesh.params.size=0.08", "--set",
+            "mesh.params.wall_size=0.08", "--scale", "mesh.params.size", "--scale",
+            "mesh.params.wall_size", "--scale", "time.dt", "--out", str(out))
+    rows = list(csv.DictReader(open(out / "runs.csv")))
+    assert [float(r["factor"]) for r in rows] == [1.0, 4.0]
+    assert 3.0 < int(rows[1]["nodes"]) / int(rows[0]["nodes"]) < 5.0     # about 4 times the nodes
+    # the same CFL: dt scaled with h (measured 0.23 and 0.20 on these tiny meshes)
+    assert abs(float(rows[1]["cfl_max"]) / float(rows[0]["cfl_max"]) - 1.0) < 0.3
+    assert float(rows[1]["us_per_step_per_node"]) > 0.0
+
+
+@pytest.mark.mpi
 def test_dt_study_script_launches_its_runs(tmp_path):
     """The script imports pfem2mpi (an MPI singleton) and then starts mpirun: the child must get a
     clean environment, or it exits 1 silently."""
