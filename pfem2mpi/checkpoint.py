@@ -108,15 +108,6 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     check_all(comm, np.array_equal(nodes["mid"], np.arange(lo, hi)),
               f"checkpoint: rank {comm.rank} did not receive its block of nodes")
 
-    # measured work: sub-steps per step begun in each cell (ghost cells' counts go to their owner)
-    counts, steps = solver.take_work()        # (steps: the same on every rank)
-    cw = records(gid=mesh.cell_gid, n=counts)
-    cw = exchange(comm, block_rank(cw["gid"], Nc, comm.size), cw)
-    clo, chi = block(Nc, comm.size, comm.rank)
-    work = np.zeros(chi - clo)
-    np.add.at(work, cw["gid"] - clo, cw["n"])
-    work /= max(steps, 1)
-
     pt = s.parts
     prt = records(cell=mesh.cell_gid[pt.cell], pid=pt.pid, x=pt.x, v=pt.v)
     prt = exchange(comm, block_rank(prt["cell"], Nc, comm.size), prt)
@@ -142,8 +133,6 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
             hook("nodes")
         for k in ("x", "v", "pid", "cell"):
             w.block(f"particles/{k}", plo, prt[k])
-        w.block("cells/substeps_per_step", clo, work)
-        w.attrs("cells", work_steps=steps)
         names = comm.bcast(sorted(logs) if comm.rank == 0 else None, root=0)
         for name in names:
             rows = np.array(logs[name].rows, dtype=float) if comm.rank == 0 else None

@@ -291,7 +291,7 @@ def boundary_map(gm, nbr, faces):
 
 
 # ---------------------------------------------------------------------------------- partition
-def cell_work(gm, case, velocity=None, substeps=None):
+def cell_work(gm, case, velocity=None):
     """Expected cost of each cell in a step, as two balance constraints (Nc, 2): the FEM stages
     and the per-particle work (1 per cell: about the same in every cell), and the streamline
     sub-steps of its particles, U dt / (substep_courant h).  U is the cell's speed in `velocity`
@@ -303,11 +303,7 @@ def cell_work(gm, case, velocity=None, substeps=None):
     and 54% are measured on the downstream rank (particles that cross the cut finish their
     sub-steps there), and the velocity-weighted partition is within 0.01% of the uniform one.
     The velocity weighting is for flows whose developed state is far from the initial one;
-    no measured case here gains from it yet.  `substeps` (Nc,): the sub-steps per step measured
-    in each cell where they were taken (a checkpoint's cells/substeps_per_step), which sees the
-    particles that cross the cut: when given (and not all zero) it is the second constraint."""
-    if substeps is not None and len(substeps) == len(gm.cells) and np.sum(substeps) > 0:
-        return np.stack([np.ones(len(gm.cells)), np.rint(substeps) + 1], axis=1).astype(np.int64)
+    no measured case here gains from it yet."""
     from .expr import evaluate_at
     d = gm.dim
     m = np.abs(math.factorial(d) * simplex.signed_measure(gm.points[gm.cells]))
@@ -538,8 +534,8 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
     Mesh, and hand the same partition to a distributed DMPlex, checked against the solver's
     owned and ghost cells.  The solver works on the plain arrays, so the DMPlex (about 4 KB per
     owned node in 3D, interpolated with its overlap) is freed after the check unless
-    `keep_dmplex` (then `mesh.dm`, `mesh.dm_cell`).  `velocity_from`: a checkpoint whose measured
-    sub-steps per cell (or else its nodal velocity) weight the partition (cell_work)."""
+    `keep_dmplex` (then `mesh.dm`, `mesh.dm_cell`).  `velocity_from`: a checkpoint whose nodal
+    velocity weights the partition (cell_work)."""
     from .parallel import check_all
 
     def build():
@@ -549,18 +545,16 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
         check_names(gm.names, case, path)
         from .config import check_dimension
         check_dimension(case, gm.dim, repr(path))
-        velocity = substeps = None
+        velocity = None
         if velocity_from is not None and comm.size > 1:
             import h5py
             try:
                 with h5py.File(velocity_from, "r") as f:
                     velocity = f["nodes/velocity"][...]
-                    if "cells/substeps_per_step" in f:      # (checkpoints since 2026-12-17)
-                        substeps = f["cells/substeps_per_step"][...]
             except (OSError, KeyError):
                 velocity = None     # checkpoint.check_mesh reports a foreign or broken file
         part = metis_partition(gm.cells, len(gm.points), comm.size,
-                               cell_work(gm, case, velocity, substeps))
+                               cell_work(gm, case, velocity))
         return gm, part, split(gm, comm.size, part)
 
     gm, part, parts = on_root(comm, build) or (None, None, None)

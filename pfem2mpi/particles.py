@@ -275,7 +275,7 @@ def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dt
 
 @njit(cache=True, fastmath=True)
 def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr, edge_kind,
-            n_own_cells, work, D):
+            n_own_cells, D):
     """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
     acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
     step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
@@ -290,7 +290,7 @@ def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nb
     to walls only at the nodes, and momentum carried into a wall would come back through the
     projection as a spurious force.
     Returns the number of sub-steps taken and of halo overruns (a midpoint beyond the ghost layer,
-    integrated with an Euler sub-step instead); work[c] counts the sub-steps begun in local cell c.
+    integrated with an Euler sub-step instead).
     """
     d = len(D)
     px = np.empty(d)        # position, velocity of the particle
@@ -359,7 +359,6 @@ def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nb
                 pv[a] += hs * acc[a]
             n_left -= 1
             taken += 1
-            work[c] += 1
             if r == HIT_OPEN:
                 st = OUTFLOW
                 for a in range(d):
@@ -402,7 +401,7 @@ def _held(V, A_time, cells, c, lam, rest, pv, work, D):
 
 
 def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells,
-           A_time=None, work=None):
+           A_time=None):
     """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
 
     Triangles use _advect_tri, the same steps unrolled for three vertices with the point and
@@ -410,16 +409,13 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
     33 million sub-steps/s, jobs/bench_streamlines.py, one core), and with fastmath the
     compiler contracts the two into FMAs differently (a few ulps per step).  Every other kernel
     is generic.  A_time (default zero): dV_D/dt, for particles held at a velocity boundary.
-    work (int64, one per local cell, or None): incremented by the sub-steps begun in each cell
-    (the measured partition weights, mesh.cell_work).
     """
     A_time = np.zeros_like(V) if A_time is None else A_time
-    work = np.zeros(len(cells), dtype=np.int64) if work is None else work
     if x.shape[1] == 2:
         return _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr,
-                           edge_kind, n_own_cells, work)
+                           edge_kind, n_own_cells)
     return _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr,
-                   edge_kind, n_own_cells, work, _dim(x))
+                   edge_kind, n_own_cells, _dim(x))
 
 
 # ------------------------------------------------------------- the triangle streamline kernel
@@ -501,7 +497,7 @@ def _held_tri(V, A_time, cells, c, l0, l1, l2, rest):
 
 @njit(cache=True, fastmath=True)
 def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr, edge_kind,
-                n_own_cells, work):
+                n_own_cells):
     """advect (see _advect) unrolled for triangles: (x, y) and (l0, l1, l2) as scalars."""
     taken = 0
     overruns = 0
@@ -557,7 +553,6 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary
             vy += hs * ay
             n_left -= 1
             taken += 1
-            work[c] += 1
             if r == HIT_OPEN:
                 st = OUTFLOW
                 px, py = nx, ny

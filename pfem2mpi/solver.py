@@ -295,9 +295,6 @@ class Solver:
         self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
         np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
         self.counters = Counters(setup_seconds=setup_seconds)
-        # sub-steps begun in each local cell since the last checkpoint (its partition weights)
-        self.cell_substeps = np.zeros(len(mesh.cells), dtype=np.int64)
-        self.work_steps = 0
         self.timer = Timer(self.counters)
         # work fields
         self.A = Nodal(mesh, d)
@@ -476,13 +473,11 @@ class Solver:
             def integrate(pp):
                 taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
                                        As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                                       self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time,
-                                       work=self.cell_substeps)
+                                       self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time)
                 self.counters.substeps += taken
                 self.counters.overruns += over
 
             self.migrator.run(parts, integrate)
-            self.work_steps += 1
             out = parts.status == P.OUTFLOW
             s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
             if out.any():
@@ -622,14 +617,6 @@ class Solver:
             s.p.own[:] += self.dp.own
             s.p.update()
         return V0
-
-    def take_work(self):
-        """The sub-steps begun per local cell and the steps they cover, since the last call
-        (checkpoint.write stores them: a restart partitions on them, mesh.cell_work)."""
-        work, steps = self.cell_substeps.copy(), self.work_steps
-        self.cell_substeps[:] = 0
-        self.work_steps = 0
-        return work, steps
 
     # ------------------------------------------------------------------ diagnostics
     def cell_cfl(self, V):

@@ -114,23 +114,6 @@ def test_restart_across_rank_counts(reference, base, src, dst):
 
 
 @pytest.mark.mpi
-def test_checkpoints_hold_the_measured_substeps_per_cell(reference):
-    """cells/substeps_per_step: the sub-steps begun in each cell per step since the previous
-    checkpoint (a restart's partition weights, mesh.cell_work), summed over the ranks that took
-    them: all of the run's sub-steps, the same per cell on 1 and 2 ranks."""
-    got = {}
-    for n in (1, 2):
-        with h5py.File(ckpt(reference[n], N)) as a, h5py.File(ckpt(reference[n], 2 * N)) as b:
-            assert a["cells"].attrs["work_steps"] == N and b["cells"].attrs["work_steps"] == N
-            wa, wb = a["cells/substeps_per_step"][...], b["cells/substeps_per_step"][...]
-            assert len(wa) == a.attrs["n_cells"]
-            assert round(wa.sum() * N) == a["counters"].attrs["substeps"]
-            assert round((wa.sum() + wb.sum()) * N) == b["counters"].attrs["substeps"]
-            got[n] = wa
-    assert np.array_equal(got[1], got[2]) and (got[1] > 0).mean() > 0.9
-
-
-@pytest.mark.mpi
 def test_sigkill_during_checkpoint_write_restarts_from_previous(reference, base):
     d = base / "killed"
     r = run(2, d, "--steps", str(2 * N), "--set", "checkpoint.every=4", check=False,

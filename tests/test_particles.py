@@ -464,14 +464,11 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
         P.substeps(parts.x, parts.cell, V, 0.3, 0.25, 50, m.points, m.cells, m.bary, m.h,
                    parts.nsub, parts.dts)
         parts.status[:] = P.ACTIVE
-        work = np.zeros(len(m.cells), dtype=np.int64)
         r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
-                   0.5 * A, m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells, work)
-        res.append((r, parts, work))
-    (r1, p1, w1), (r2, p2, w2) = res
+                   0.5 * A, m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
+        res.append((r, parts))
+    (r1, p1), (r2, p2) = res
     assert r1 == r2 and r1[0] > len(p1)
-    # the sub-steps counted where each began: all of them, the same cells in both kernels
-    assert w1.sum() == r1[0] and np.array_equal(w1, w2) and (w1 > 0).sum() > len(m.cells) // 2
     assert np.array_equal(p1.status, p2.status) and np.array_equal(p1.cell, p2.cell)
     assert (p1.status == P.OUTFLOW).sum() > 0 and (p1.status == P.DONE).sum() > 0
     assert np.abs(p1.x - p2.x).max() < 1e-13 and np.abs(p1.v - p2.v).max() < 1e-13
