@@ -1,4 +1,4 @@
-"""Strong and weak scaling of pfem2mpi, stage by stage (the paper's Figure 18).
+"""Strong and weak scaling of pfem2mpi, and its cost against the mesh, stage by stage.
 
     # strong: the same mesh on 1 and 2 ranks (more ranks: add --oversubscribe, correctness only)
     .venv/bin/python jobs/scaling.py strong cases/dfg_2d2.toml --ranks 1 2 --steps 200
@@ -109,7 +109,7 @@ def main():
                     help="mesh mode: the size keys are divided by sqrt(factor), on --ranks[0] ranks")
     ap.add_argument("--repeat", type=int, default=1, help="runs per rank count; the fastest counts")
     ap.add_argument("--scale", action="append", default=[],
-                    help="weak scaling: a size key divided by sqrt(ranks) (repeatable)")
+                    help="weak / mesh: a size key (or time.dt) divided by sqrt(ranks) / sqrt(factor) (repeatable)")
     ap.add_argument("--set", action="append", default=[], help="passed to every run")
     ap.add_argument("--launcher", default="mpirun -n {n}")
     ap.add_argument("--oversubscribe", action="store_true")

@@ -10,7 +10,8 @@ Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
        material acceleration, extrapolated from the interior where the flow crosses the boundary
        (boundary_accel.py; all of it along the path, also for pressure_gradient = "trapezoidal")
   II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS);
-       by default V and a are extrapolated to t^{n+1/2} (V^n + e (V^n - V^{n-1}), e = 1/2)
+       by default V and a are extrapolated to t^{n+1/2} (V^n + e (V^n - V^{n-1}), e = 1/2),
+       the viscous part of a to t^{n+1/2-theta_v} (solver.viscous_time, below)
   III  the particle increments v_p - V^n(x_p) are projected to the nodes:  dV^
   IV   [rho M + theta dt K] dV = rho M dV^             (implicit viscous correction)
        V~ = V^n + dV
@@ -434,7 +435,7 @@ class Solver:
             self.A.own[:] = -(wv * kv + w * self.Pi.own) / (rho * ml)
             if self.split is not self.Pi:         # what the trapezoidal halves split
                 self.split.own[:] = (self.Pi.own + kv) / ml
-            if self.centre_now:
+            if self.centre_now and self.viscous_on_path:   # ("mesh": IV takes the shift)
                 with self.KdV_old as kdo:
                     kdo = kdo.reshape(-1, d)
                     if self.split is not self.Pi:
