@@ -174,6 +174,40 @@ def _interp(f, cells, c, lam, out, D):
 
 
 @njit(cache=True)
+def _affine(C, c, o, xp, out, D):
+    """out = the fields o .. o + d - 1 of the per-cell affine forms C (see cell_forms) at xp."""
+    for a in range(len(D)):
+        s = C[c, o + a, 0]
+        for t in range(len(D)):
+            s += C[c, o + a, 1 + t] * xp[t]
+        out[a] = s
+
+
+@njit(cache=True)
+def _cell_forms(F, cells, bary, C, D):
+    for c in range(len(cells)):
+        for a in range(F.shape[1]):
+            for t in range(len(D) + 1):
+                s = bary[c, 0, t] * F[cells[c, 0], a]
+                for k in range(1, len(D) + 1):
+                    s += bary[c, k, t] * F[cells[c, k], a]
+                C[c, a, t] = s
+
+
+def cell_forms(F, cells, bary):
+    """The P1 field F (n, m) of every cell as an affine form: C (nc, m, d + 1) with
+    F_a(x) = C[c, a, 0] + sum_t C[c, a, 1 + t] x_t in cell c (lambda_k = bary[c, k] . (1, x), so
+    C[c, a, t] = sum_k bary[c, k, t] F[cells[c, k], a]).  The streamline kernels evaluate V and A
+    from it: one contiguous row per cell and no barycentric step between a position and its
+    velocity, which shortens each sub-step's chain of dependent operations (jobs/
+    bench_streamlines.py: 28 -> 33 M sub-steps/s in 2D)."""
+    d = cells.shape[1] - 1
+    C = np.empty((len(cells), F.shape[1], d + 1))
+    _cell_forms(np.ascontiguousarray(F, dtype=np.float64), cells, bary, C, DIM[d])
+    return C
+
+
+@njit(cache=True)
 def _argmax(lam, D):
     """The sub-element: the first k of largest lam[k]."""
     k = 0
@@ -274,11 +308,12 @@ def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dt
 
 
 @njit(cache=True, fastmath=True)
-def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr, edge_kind,
+def _advect(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, nbr, edge_kind,
             n_own_cells, D):
     """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
     acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
-    step-n fields, or their extrapolation to t^{n+1/2}: see solver.py).
+    step-n fields, or their extrapolation to t^{n+1/2}: see solver.py; VA = cell_forms of
+    [V, A], V nodal for the particles held at a boundary).
 
     Works on particles with status ACTIVE or UNLOCATED; leaves each DONE (in an owned cell),
     MIGRATE (in a ghost cell: the owner continues from the same state), UNLOCATED (its new
@@ -312,7 +347,8 @@ def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nb
         for a in range(d):
             px[a] = x[p, a]
             pv[a] = v[p, a]
-        held = False
+        n_left = nsub[p]
+        hs = dts[p]
         if st == UNLOCATED:
             r, c = _walk(c, px, bary, nbr, edge_kind, lam, D)
             if r == HIT_OPEN:
@@ -321,19 +357,13 @@ def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nb
             if r == HIT_HALO:
                 cell[p] = c
                 continue
-            held = r == HIT_WALL
+            if r == HIT_WALL:
+                _clamp(points, cells, c, lam, px, D)
+                _held(V, A_time, cells, c, lam, n_left * hs, pv, acc, D)
+                n_left = 0
             st = ACTIVE
-        else:
-            _lam(bary, c, px, lam, D)
-        n_left = nsub[p]
-        hs = dts[p]
-        if held:
-            _clamp(points, cells, c, lam, px, D)
-            _held(V, A_time, cells, c, lam, n_left * hs, pv, acc, D)
-            n_left = 0
         while n_left > 0:
-            # lam are the coordinates of px in c
-            _interp(V, cells, c, lam, u, D)
+            _affine(VA, c, 0, px, u, D)
             for a in range(d):
                 mx[a] = px[a] + 0.5 * hs * u[a]
             r, cm = _walk(c, mx, bary, nbr, edge_kind, mlam, D)
@@ -343,12 +373,12 @@ def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nb
                     break
                 overruns += 1
                 cm = c
-                for k in range(d + 1):
-                    mlam[k] = lam[k]
+                for a in range(d):
+                    mx[a] = px[a]
             elif r != FOUND:
                 _clamp(points, cells, cm, mlam, mx, D)
-            _interp(V, cells, cm, mlam, u, D)
-            _interp(A, cells, cm, mlam, acc, D)
+            _affine(VA, cm, 0, mx, u, D)
+            _affine(VA, cm, d, mx, acc, D)
             for a in range(d):
                 nx[a] = px[a] + hs * u[a]
             r, cn = _walk(c, nx, bary, nbr, edge_kind, nlam, D)
@@ -377,8 +407,6 @@ def _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nb
             for a in range(d):
                 px[a] = nx[a]
             c = cn
-            for k in range(d + 1):
-                lam[k] = nlam[k]
         if st == ACTIVE:
             st = DONE if c < n_own_cells else MIGRATE
         status[p] = st
@@ -401,7 +429,7 @@ def _held(V, A_time, cells, c, lam, rest, pv, work, D):
 
 
 def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells,
-           A_time=None):
+           A_time=None, forms=None):
     """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
 
     Triangles use _advect_tri, the same steps unrolled for three vertices with the point and
@@ -409,12 +437,16 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
     33 million sub-steps/s, jobs/bench_streamlines.py, one core), and with fastmath the
     compiler contracts the two into FMAs differently (a few ulps per step).  Every other kernel
     is generic.  A_time (default zero): dV_D/dt, for particles held at a velocity boundary.
+    forms: cell_forms of [V, A] if the caller has them (the solver computes them once per step
+    rather than once per migration round).
     """
     A_time = np.zeros_like(V) if A_time is None else A_time
+    if forms is None:
+        forms = cell_forms(np.hstack([V, A]), cells, bary)
     if x.shape[1] == 2:
-        return _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr,
-                           edge_kind, n_own_cells)
-    return _advect(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr,
+        return _advect_tri(x, v, cell, nsub, dts, status, forms, V, A_time, points, cells, bary,
+                           nbr, edge_kind, n_own_cells)
+    return _advect(x, v, cell, nsub, dts, status, forms, V, A_time, points, cells, bary, nbr,
                    edge_kind, n_own_cells, _dim(x))
 
 
@@ -435,6 +467,13 @@ def _interp_tri(f, cells, c, l0, l1, l2):
     i, j, k = cells[c, 0], cells[c, 1], cells[c, 2]
     return (l0 * f[i, 0] + l1 * f[j, 0] + l2 * f[k, 0],
             l0 * f[i, 1] + l1 * f[j, 1] + l2 * f[k, 1])
+
+
+@njit(cache=True, inline="always")
+def _affine_tri(C, c, o, x, y):
+    """Fields o, o + 1 of the affine forms C (see cell_forms) in cell c at (x, y)."""
+    return (C[c, o, 0] + C[c, o, 1] * x + C[c, o, 2] * y,
+            C[c, o + 1, 0] + C[c, o + 1, 1] * x + C[c, o + 1, 2] * y)
 
 
 @njit(cache=True, inline="always")
@@ -496,7 +535,7 @@ def _held_tri(V, A_time, cells, c, l0, l1, l2, rest):
 
 
 @njit(cache=True, fastmath=True)
-def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary, nbr, edge_kind,
+def _advect_tri(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, nbr, edge_kind,
                 n_own_cells):
     """advect (see _advect) unrolled for triangles: (x, y) and (l0, l1, l2) as scalars."""
     taken = 0
@@ -508,7 +547,8 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary
         c = cell[p]
         px, py = x[p, 0], x[p, 1]
         vx, vy = v[p, 0], v[p, 1]
-        held = False
+        n_left = nsub[p]
+        hs = dts[p]
         if st == UNLOCATED:
             r, c, l0, l1, l2 = _walk_tri(c, px, py, bary, nbr, edge_kind)
             if r == HIT_OPEN:
@@ -517,19 +557,13 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary
             if r == HIT_HALO:
                 cell[p] = c
                 continue
-            held = r == HIT_WALL
+            if r == HIT_WALL:
+                px, py, l0, l1, l2 = _clamp_tri(points, cells, c, l0, l1, l2)
+                vx, vy = _held_tri(V, A_time, cells, c, l0, l1, l2, n_left * hs)
+                n_left = 0
             st = ACTIVE
-        else:
-            l0, l1, l2 = _lam_tri(bary, c, px, py)
-        n_left = nsub[p]
-        hs = dts[p]
-        if held:
-            px, py, l0, l1, l2 = _clamp_tri(points, cells, c, l0, l1, l2)
-            vx, vy = _held_tri(V, A_time, cells, c, l0, l1, l2, n_left * hs)
-            n_left = 0
         while n_left > 0:
-            # (l0, l1, l2) are the coordinates of (px, py) in c
-            ux, uy = _interp_tri(V, cells, c, l0, l1, l2)
+            ux, uy = _affine_tri(VA, c, 0, px, py)
             mx = px + 0.5 * hs * ux
             my = py + 0.5 * hs * uy
             r, cm, m0, m1, m2 = _walk_tri(c, mx, my, bary, nbr, edge_kind)
@@ -538,11 +572,11 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary
                     st = MIGRATE
                     break
                 overruns += 1
-                cm, m0, m1, m2 = c, l0, l1, l2
+                cm, mx, my = c, px, py
             elif r != FOUND:
                 mx, my, m0, m1, m2 = _clamp_tri(points, cells, cm, m0, m1, m2)
-            ux, uy = _interp_tri(V, cells, cm, m0, m1, m2)
-            ax, ay = _interp_tri(A, cells, cm, m0, m1, m2)
+            ux, uy = _affine_tri(VA, cm, 0, mx, my)
+            ax, ay = _affine_tri(VA, cm, 2, mx, my)
             nx = px + hs * ux
             ny = py + hs * uy
             r, cn, n0, n1, n2 = _walk_tri(c, nx, ny, bary, nbr, edge_kind)
@@ -566,7 +600,6 @@ def _advect_tri(x, v, cell, nsub, dts, status, V, A, A_time, points, cells, bary
                 vx, vy = _held_tri(V, A_time, cells, cn, n0, n1, n2, n_left * hs)
                 n_left = 0
             px, py, c = nx, ny, cn
-            l0, l1, l2 = n0, n1, n2
         if st == ACTIVE:
             st = DONE if c < n_own_cells else MIGRATE
         status[p] = st

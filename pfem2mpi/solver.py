@@ -470,11 +470,13 @@ class Solver:
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
                        parts.nsub, parts.dts)
             parts.status[:] = P.ACTIVE
+            forms = P.cell_forms(np.hstack([Vs, As]), mesh.cells, mesh.bary)
 
             def integrate(pp):
                 taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
                                        As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                                       self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time)
+                                       self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time,
+                                       forms=forms)
                 self.counters.substeps += taken
                 self.counters.overruns += over
 

@@ -464,7 +464,8 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
         P.substeps(parts.x, parts.cell, V, 0.3, 0.25, 50, m.points, m.cells, m.bary, m.h,
                    parts.nsub, parts.dts)
         parts.status[:] = P.ACTIVE
-        r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+        forms = P.cell_forms(np.hstack([V, A]), m.cells, m.bary)
+        r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, forms, V,
                    0.5 * A, m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
         res.append((r, parts))
     (r1, p1), (r2, p2) = res
@@ -472,6 +473,29 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
     assert np.array_equal(p1.status, p2.status) and np.array_equal(p1.cell, p2.cell)
     assert (p1.status == P.OUTFLOW).sum() > 0 and (p1.status == P.DONE).sum() > 0
     assert np.abs(p1.x - p2.x).max() < 1e-13 and np.abs(p1.v - p2.v).max() < 1e-13
+
+
+def test_cell_forms_are_the_p1_interpolant():
+    """cell_forms: F(x) = C[c, a, 0] + C[c, a, 1:] . x reproduces the nodal values at the
+    vertices of each cell (a hand-made triangle and tetrahedron, and a linear field exactly)."""
+    tri = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    tet = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 0.5]])
+    from pfem2mpi.simplex import cell_geometry
+    for pts in (tri, tet):
+        d = pts.shape[1]
+        cells = np.arange(d + 1)[None, :]
+        _, bary, _, _ = cell_geometry(pts, cells)
+        F = np.column_stack([pts @ np.arange(1, d + 1) + 3.0, np.arange(d + 1.0) ** 2])
+        C = P.cell_forms(F, cells, bary)
+        assert C.shape == (1, 2, d + 1)
+        # the linear field 3 + x + 2 y (+ 3 z): C = (3, 1, 2, (3))
+        assert np.allclose(C[0, 0], [3.0, *np.arange(1, d + 1)], atol=1e-14)
+        at_vertices = C[0, :, 0][None, :] + pts @ C[0, :, 1:].T
+        assert np.allclose(at_vertices, F, atol=1e-13)
+    # the triangle's second field 0, 1, 4 at (0,0), (2,0), (0,1): 0 + x / 2 + 4 y
+    C = P.cell_forms(np.array([[0.0], [1.0], [4.0]]), np.array([[0, 1, 2]]),
+                     cell_geometry(tri, np.array([[0, 1, 2]]))[1])
+    assert np.allclose(C[0, 0], [0.0, 0.5, 4.0], atol=1e-14)
 
 
 def test_warmup_3d():
