@@ -11,7 +11,7 @@ import time
 import numpy as np
 from mpi4py import MPI
 
-from .particles import ACTIVE, MIGRATE, UNLOCATED, Particles
+from .particles import ACTIVE, GONE, MIGRATE, UNLOCATED, Particles
 from .parallel import RunError
 
 # Errors found on one rank only are RuntimeErrors (not RunError, which every rank raises
@@ -75,18 +75,20 @@ class Migrator:
         MPI.Request.Waitall(reqs)
 
         got = np.concatenate([bufs[r] for r in self.nbrs]) if self.nbrs else np.empty(0, self.wire)
-        if len(idx) or len(got):        # one copy of the particle arrays, and only if needed
-            keep = np.ones(len(parts), dtype=bool)
-            keep[idx] = False
+        parts.status[idx] = GONE        # removed once, after the last round (run)
+        if len(got):
             status = np.where(got["status"] == UNLOCATED, UNLOCATED, ACTIVE)
-            parts.replace(keep, Particles(len(got), x=got["x"], v=got["v"], dts=got["dts"],
-                                          pid=got["pid"], cell=self.local_cell(got["gcell"]),
-                                          nsub=got["nsub"], status=status))
+            parts.extend(Particles(len(got), x=got["x"], v=got["v"], dts=got["dts"],
+                                   pid=got["pid"], cell=self.local_cell(got["gcell"]),
+                                   nsub=got["nsub"], status=status))
         self.sent_total += len(idx)
         return len(idx)
 
     def run(self, parts, integrate):
-        """Alternate `integrate(parts)` and exchanges until no rank has a particle in flight."""
+        """Alternate `integrate(parts)` and exchanges until no rank has a particle in flight.
+        The particles sent away are left in place with status GONE (the kernels skip them) and
+        the received ones appended, so that a round costs the particles that move, not a copy
+        of the whole set; the caller removes the GONE ones once (with the outflow)."""
         rounds = 0
         while True:
             integrate(parts)

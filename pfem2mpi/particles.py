@@ -17,8 +17,9 @@ NPAT the number of pattern points per sub-element (3 in 2D, 4 in 3D).
 import numpy as np
 from numba import njit
 
-# particle status during streamline integration and migration
-ACTIVE, DONE, MIGRATE, UNLOCATED, OUTFLOW = 0, 1, 2, 3, 4
+# particle status during streamline integration and migration (GONE: sent to another rank,
+# removed after the last migration round)
+ACTIVE, DONE, MIGRATE, UNLOCATED, OUTFLOW, GONE = 0, 1, 2, 3, 4, 5
 # results of a walk
 FOUND, HIT_WALL, HIT_OPEN, HIT_HALO = 0, 1, 2, 3
 MAX_WALK = 500

@@ -483,8 +483,9 @@ class Solver:
             self.migrator.run(parts, integrate)
             out = parts.status == P.OUTFLOW
             s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
-            if out.any():
-                parts.keep(~out)
+            gone = out | (parts.status == P.GONE)
+            if gone.any():
+                parts.keep(~gone)
             if s.step % 20 == 0:
                 parts.sort()      # memory locality for the kernels; results do not depend on it
         self.counters.seconds["II_migration"] = self.migrator.seconds
