@@ -26,6 +26,7 @@ def run(dim=2):
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, m.cells, m.bary, out)
     P.subelement(parts.x, parts.cell, m.bary)
+    P.reseed(m, parts, 1, 3, 1, V)
     parts.keep(np.ones(len(parts), dtype=bool))      # the compaction kernel, float and int
     P.audit(parts.x, parts.cell, m.bary, m.n_own_cells, 1e-9)
     mom = np.zeros((4, NMOM))
@@ -59,6 +60,7 @@ def _run3():
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, cells, bary, out)
     P.subelement(parts.x, parts.cell, bary)
+    P.reseed(m, parts, 1, 3, 1, V)
     parts.keep(np.ones(len(parts), dtype=bool))
     P.audit(parts.x, parts.cell, bary, 1, 1e-9)
     mom = np.zeros((4, nmom(3)))

@@ -722,32 +722,70 @@ def seed(mesh, counts_needed, step, first_pattern, V):
     return p
 
 
+@njit(cache=True)
+def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, D):
+    """Counts per owned sub-element (n_own_cells, d + 1) and the particles to keep: in every
+    sub-element with more than pmax, all but the pmax of smallest id."""
+    d = len(D)
+    xp = np.empty(d)
+    lam = np.empty(d + 1)
+    n = len(cell)
+    key = np.empty(n, dtype=np.int64)
+    count = np.zeros(n_own_cells * (d + 1), dtype=np.int64)
+    for p in range(n):
+        for a in range(d):
+            xp[a] = x[p, a]
+        _lam(bary, cell[p], xp, lam, D)
+        key[p] = cell[p] * (d + 1) + _argmax(lam, D)
+        count[key[p]] += 1
+    keep = np.ones(n, dtype=np.bool_)
+    # the particles of each over-full sub-element, gathered by key (CSR), then the largest ids out
+    slot = np.full(len(count), -1, dtype=np.int64)
+    n_over = 0
+    for k in range(len(count)):
+        if count[k] > pmax:
+            slot[k] = n_over
+            n_over += 1
+    if n_over == 0:
+        return count.reshape(n_own_cells, d + 1), keep
+    start = np.zeros(n_over + 1, dtype=np.int64)
+    for k in range(len(count)):
+        if slot[k] >= 0:
+            start[slot[k] + 1] = count[k]
+    for j in range(n_over):
+        start[j + 1] += start[j]
+    fill = start[:-1].copy()
+    members = np.empty(start[-1], dtype=np.int64)
+    for p in range(n):
+        j = slot[key[p]]
+        if j >= 0:
+            members[fill[j]] = p
+            fill[j] += 1
+    for k in range(len(count)):
+        j = slot[k]
+        if j < 0:
+            continue
+        for _ in range(count[k] - pmax):
+            best = -1
+            for q in range(start[j], start[j + 1]):
+                p = members[q]
+                if keep[p] and (best < 0 or pid[p] > pid[best]):
+                    best = p
+            keep[best] = False
+        count[k] = pmax
+    return count.reshape(n_own_cells, d + 1), keep
+
+
 def reseed(mesh, parts, pmin, pmax, step, V):
     """Keep between pmin and pmax (pmin <= NPAT) particles in every owned sub-element.
 
     Empty-ish sub-elements get new particles (velocity from the nodal field V); over-full ones
     lose the particles with the largest ids.  Returns (number added, number deleted).
     """
-    nco = mesh.n_own_cells
     d = mesh.points.shape[1]
-    nsub = d + 1
-    sub = subelement(parts.x, parts.cell, mesh.bary)
-    key = parts.cell * nsub + sub
-    count = np.bincount(key, minlength=nsub * nco).reshape(nco, nsub)
-    mask = np.ones(len(parts), dtype=bool)
-    deleted = 0
-    over = count > pmax
-    if over.any():
-        sel = np.flatnonzero(over.ravel()[key])
-        order = sel[np.lexsort((-parts.pid[sel], key[sel]))]
-        # within each over-full sub-element drop the first (count - pmax) of the id-descending order
-        k = key[order]
-        first = np.r_[0, np.flatnonzero(np.diff(k)) + 1]
-        rank_in = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
-        drop = order[rank_in < (count.ravel()[k] - pmax)]
-        mask[drop] = False
-        deleted = len(drop)
-        count = np.minimum(count, pmax)
+    count, mask = _reseed_plan(parts.x, parts.cell, parts.pid, mesh.bary, mesh.n_own_cells, pmax,
+                               _dim(parts.x))
+    deleted = len(mask) - int(np.count_nonzero(mask))
     need = np.maximum(pmin - count, 0)
     new = (seed(mesh, need, step, np.minimum(count, n_pattern(d) - need), V) if need.any()
            else Particles(dim=d))

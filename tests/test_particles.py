@@ -502,5 +502,6 @@ def test_warmup_3d():
     """run(dim=3) compiles the kernels for D = DIM[3] (a 3-tuple: the last argument's type)."""
     from pfem2mpi._warmup import run
     run(dim=3)
-    for k in (P._advect, P._substeps, P._interpolate, P._backtrack, P._audit, P._subelement):
+    for k in (P._advect, P._substeps, P._interpolate, P._backtrack, P._audit, P._subelement,
+              P._reseed_plan, P._cell_forms):
         assert 3 in [sig[-1].count for sig in k.signatures], k
