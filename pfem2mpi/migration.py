@@ -20,7 +20,7 @@ from .parallel import RunError
 def wire(d):
     """The message record of one particle in d dimensions."""
     return np.dtype([("x", "f8", d), ("v", "f8", d), ("dts", "f8"), ("pid", "i8"), ("gcell", "i8"),
-                     ("nsub", "i8"), ("status", "i8")])
+                     ("nsub", "i4"), ("status", "i1")])
 
 
 class Migrator:
@@ -33,7 +33,8 @@ class Migrator:
         self.wire = wire(mesh.dim)
         self._order = np.argsort(mesh.cell_gid)
         self._sorted = mesh.cell_gid[self._order]
-        self.sent_total = 0
+        self.sent_total = 0      # particles sent, their bytes, exchange rounds (this process)
+        self.bytes_total = 0
         self.rounds_total = 0
         self.seconds = 0.0       # time spent in exchanges (and waiting for other ranks)
 
@@ -82,6 +83,7 @@ class Migrator:
                                    pid=got["pid"], cell=self.local_cell(got["gcell"]),
                                    nsub=got["nsub"], status=status))
         self.sent_total += len(idx)
+        self.bytes_total += self.wire.itemsize * len(idx)
         return len(idx)
 
     def run(self, parts, integrate):

@@ -36,13 +36,16 @@ PATTERNS = {2: np.array([[2 / 3, 1 / 6, 1 / 6], [0.45, 0.40, 0.15], [0.45, 0.15,
 PATTERN = PATTERNS[2]
 
 VEC = -1   # FIELDS width of the (n, d) fields
+# 8-byte positions, velocities, sub-step lengths and global ids (ids reach step x cells x 12);
+# the local cell and the sub-steps left in 32 bits, the status in 8: 57 bytes a particle in 2D,
+# 73 in 3D (72 and 88 with every field in 8 bytes)
 FIELDS = {"x": (np.float64, VEC), "v": (np.float64, VEC), "pid": (np.int64, 0),
-          "cell": (np.int64, 0), "nsub": (np.int64, 0), "dts": (np.float64, 0),
-          "status": (np.int64, 0)}
+          "cell": (np.int32, 0), "nsub": (np.int32, 0), "dts": (np.float64, 0),
+          "status": (np.int8, 0)}
 
 
 class Particles:
-    """Structure of arrays: x, v (n, d); pid, cell (local), nsub, dts, status (n,).
+    """Structure of arrays: x, v (n, d); pid, cell (local), nsub, dts, status (n,) (FIELDS).
 
     The dimension d is `dim`, or else the width of the x (or v) given, or else 2.
     The attributes are views of length n into buffers that may be longer, so that removing

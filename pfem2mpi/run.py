@@ -11,7 +11,7 @@ from . import checkpoint, io, xdmf
 from .config import PATH_CFL
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
-from .parallel import RunError, log, on_root, peak_rss_mb
+from .parallel import GHOST_EXCHANGES, RunError, log, on_root, peak_rss_mb
 from .probes import PressureProbes
 from .solver import Solver
 
@@ -176,6 +176,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     substeps0 = solver.counters.substeps     # a restart restores the run's total on rank 0
     # a copy of the state before each step, to checkpoint the last good one after a blow-up
     keep_good = bool(ck["every"] or ck["at_end"])
+    GHOST_EXCHANGES.update(forward=0, reverse=0)    # the loop's own (summary "halo")
     loop0 = time.perf_counter()
 
     def save():
@@ -272,6 +273,22 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     return summary
 
 
+def halo(comm, mesh, migrator, steps):
+    """Per rank: owned and ghost cells and nodes, neighbour ranks, and per step of this run the
+    particles and bytes sent, the migration rounds and the ghost exchanges (values per node,
+    forward and reverse): the numbers of the README's communication model (collective)."""
+    n = max(steps, 1)
+    mine = {"cells_owned": mesh.n_own_cells, "cells_ghost": len(mesh.cells) - mesh.n_own_cells,
+            "nodes_owned": mesh.n_own_nodes, "nodes_ghost": len(mesh.points) - mesh.n_own_nodes,
+            "neighbours": len(mesh.neighbours), "particles_sent_per_step": migrator.sent_total / n,
+            "bytes_sent_per_step": migrator.bytes_total / n}
+    per_rank = comm.allgather(mine)
+    out = {k: [r[k] for r in per_rank] for k in mine}
+    out["rounds_per_step"] = migrator.rounds_total / n
+    out["ghost_exchanges_per_step"] = {k: v / n for k, v in GHOST_EXCHANGES.items()}
+    return out
+
+
 def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_step, substeps0,
               restarted_from, stopped):
     """The run's summary (summary.json), the same on every rank (collective): sizes, steps,
@@ -304,6 +321,7 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         "empty_node_backtracks_failed": comm.allreduce(c.backtrack_failed, op=MPI.SUM),
         "migration": {"sent": comm.allreduce(solver.migrator.sent_total, op=MPI.SUM),
                       "rounds": solver.migrator.rounds_total},
+        "halo": halo(comm, mesh, solver.migrator, s.step - first_step),
         "load_balance": {   # per rank: owned cells, particles, sub-steps, streamline compute time
             "cells": comm.allgather(mesh.n_own_cells),
             "particles": comm.allgather(len(s.parts)),

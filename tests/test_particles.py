@@ -475,6 +475,19 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
     assert np.abs(p1.x - p2.x).max() < 1e-13 and np.abs(p1.v - p2.v).max() < 1e-13
 
 
+def test_particle_fields_are_compact():
+    """32-bit local cells and sub-step counts, an 8-bit status: 57 bytes a particle in 2D
+    (2 x 8 position, 2 x 8 velocity, 8 id, 8 sub-step length, 4 + 4 + 1), 73 in 3D; the
+    migration record keeps the global cell and id in 64 bits (61 and 77 bytes)."""
+    from pfem2mpi.migration import wire
+    for d, size, msg in ((2, 57, 61), (3, 73, 77)):
+        p = P.Particles(10, dim=d)
+        assert sum(getattr(p, k).nbytes for k in P.FIELDS) == 10 * size
+        assert wire(d).itemsize == msg
+    p = P.Particles(3, cell=np.array([0, 2 ** 31 - 1, 5], dtype=np.int64))
+    assert p.cell.dtype == np.int32 and p.cell[1] == 2 ** 31 - 1 and p.status.dtype == np.int8
+
+
 def test_cell_forms_are_the_p1_interpolant():
     """cell_forms: F(x) = C[c, a, 0] + C[c, a, 1:] . x reproduces the nodal values at the
     vertices of each cell (a hand-made triangle and tetrahedron, and a linear field exactly)."""
