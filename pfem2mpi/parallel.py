@@ -57,23 +57,29 @@ def ghost_vec(comm, n_own, n_global, ghosts, bs=1):
     return PETSc.Vec().createGhost(ghosts, size=(n_own * bs, n_global * bs), bsize=bs, comm=comm)
 
 
-# ghost exchanges since start-up, counted in values per node (a scalar field 1, a vector d):
-# summary.json's "halo" divides them by the steps (the message model in the README)
-GHOST_EXCHANGES = {"forward": 0, "reverse": 0}
+# ghost exchanges since start-up (march resets them at the loop's start): the number of
+# scatters (one message per neighbour each) and the values per ghost node they carried (a
+# scalar field 1, a vector d); summary.json's "halo" gives them per step (the README's model)
+GHOST_EXCHANGES = {"forward": 0, "reverse": 0, "forward_values": 0, "reverse_values": 0}
+
+
+def _count(mode, vec):
+    GHOST_EXCHANGES[mode] += 1
+    GHOST_EXCHANGES[mode + "_values"] += vec.getBlockSize()
 
 
 def update_ghosts(vec):
     """Copy owner values to the ghost copies."""
     vec.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
-    GHOST_EXCHANGES["forward"] += vec.getBlockSize()
+    _count("forward", vec)
 
 
 def sum_ghosts(vec):
     """Add ghost contributions into the owners, then refresh the ghost copies."""
     vec.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
     vec.ghostUpdate(addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
-    GHOST_EXCHANGES["reverse"] += vec.getBlockSize()
-    GHOST_EXCHANGES["forward"] += vec.getBlockSize()
+    _count("reverse", vec)
+    _count("forward", vec)
 
 
 def abort_on_exception(comm=MPI.COMM_WORLD):

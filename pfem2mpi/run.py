@@ -176,7 +176,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     substeps0 = solver.counters.substeps     # a restart restores the run's total on rank 0
     # a copy of the state before each step, to checkpoint the last good one after a blow-up
     keep_good = bool(ck["every"] or ck["at_end"])
-    GHOST_EXCHANGES.update(forward=0, reverse=0)    # the loop's own (summary "halo")
+    GHOST_EXCHANGES.update({k: 0 for k in GHOST_EXCHANGES})   # the loop's own (summary "halo")
     loop0 = time.perf_counter()
 
     def save():

@@ -75,6 +75,32 @@ def test_cfl_is_logged_every_step(runs, n):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("n", [1, 2, 3])
+def test_halo_counts_in_the_summary(runs, n):
+    """summary.json "halo" (the README's communication model): owned cells and nodes add up
+    to the mesh; one rank has no ghosts or neighbours and sends nothing; on 2 and 3 ranks every
+    rank has a ghost layer and 1 .. n - 1 neighbours, the particles sent per step add up to the
+    migration total over the 20 steps, 61 bytes each (2D), and the ghost exchanges per step do
+    not depend on the rank count (the same stages run)."""
+    from pfem2mpi.migration import wire
+    s, h = runs[n]["summary"], runs[n]["summary"]["halo"]
+    assert len(h["cells_owned"]) == n
+    assert sum(h["cells_owned"]) == s["cells"] and sum(h["nodes_owned"]) == s["nodes"]
+    sent = np.array(h["particles_sent_per_step"])
+    if n == 1:
+        assert h["cells_ghost"] == [0] and h["nodes_ghost"] == [0] and h["neighbours"] == [0]
+        assert sent.tolist() == [0.0] and h["rounds_per_step"] == 1.0
+    else:
+        assert min(h["cells_ghost"]) > 0 and min(h["nodes_ghost"]) > 0
+        assert 1 <= min(h["neighbours"]) and max(h["neighbours"]) <= n - 1
+        assert abs(sent.sum() * 20 - s["migration"]["sent"]) < 1e-6 and sent.sum() > 0
+        assert np.allclose(h["bytes_sent_per_step"], wire(2).itemsize * sent)
+        assert h["rounds_per_step"] > 1.0          # a round to send, one to see none left
+    g1 = runs[1]["summary"]["halo"]["ghost_exchanges_per_step"]
+    assert h["ghost_exchanges_per_step"] == g1 and g1["forward"] >= 5 and g1["reverse"] >= 1
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2, 3])
 def test_particle_balance_exact(runs, n):
     bal = runs[n]["summary"]["particle_balance"]
     assert bal["seeded"] - bal["outflow"] - bal["deleted"] == bal["alive"]
