@@ -204,7 +204,7 @@ def cell_forms(F, cells, bary):
     C[c, a, t] = sum_k bary[c, k, t] F[cells[c, k], a]).  The streamline kernels evaluate V and A
     from it: one contiguous row per cell and no barycentric step between a position and its
     velocity, which shortens each sub-step's chain of dependent operations (jobs/
-    bench_streamlines.py: 28 -> 33 M sub-steps/s in 2D)."""
+    bench_streamlines.py, back to back: 25.6-27.2 -> 33.0 M sub-steps/s in 2D; 3D 5.96 -> 6.69 M)."""
     d = cells.shape[1] - 1
     C = np.empty((len(cells), F.shape[1], d + 1))
     _cell_forms(np.ascontiguousarray(F, dtype=np.float64), cells, bary, C, DIM[d])
@@ -338,7 +338,7 @@ def _advect(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, n
     acc = np.empty(d)
     mx = np.empty(d)        # midpoint, new position
     nx = np.empty(d)
-    lam = np.empty(d + 1)   # coordinates of px, mx, nx
+    lam = np.empty(d + 1)   # coordinates of px (an UNLOCATED walk), mx, nx (clamps, held)
     mlam = np.empty(d + 1)
     nlam = np.empty(d + 1)
     taken = 0
