@@ -26,6 +26,7 @@ What it does
 """
 import argparse
 import json
+import math
 import os
 import re
 import shutil
@@ -38,6 +39,10 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 BASHRC = "/usr/share/openfoam/etc/bashrc"
+# OpenFOAM's Courant number Co = 0.5 dt sum_f |U . S_f| / V, averaged over the directions of U,
+# is |U| dt / (COURANT_H[d] h) on a regular simplex of size h = (d! V)^(1/d): an equilateral
+# triangle extruded to a prism gives 0.49, a regular tetrahedron 0.31
+COURANT_H = {2: 0.5, 3: 0.3}
 
 HEADER = """FoamFile
 {{
@@ -74,7 +79,7 @@ def write(path, cls, obj, body):
 
 def vec_list(v):
     return f"nonuniform List<vector> {len(v)}\n(\n" + "\n".join(
-        f"({a:.12g} {b:.12g} 0)" for a, b in v) + "\n)"
+        f"({a:.12g} {b:.12g} {c:.12g})" for a, b, c in v) + "\n)"
 
 
 def scalar_list(v):
@@ -83,50 +88,50 @@ def scalar_list(v):
 
 # ----------------------------------------------------------------------------- the mesh
 def polymesh(gm, dz, out):
-    """A one-cell-thick prism mesh from the (counter-clockwise) triangles of gm.
+    """An OpenFOAM polyMesh of gm's simplices: the tetrahedra themselves in 3D; in 2D a
+    one-cell-thick layer of prisms (the triangles extruded by dz; front and back `empty`).
 
-    Points: the nodes at z = 0, then at z = dz.  Faces: the interior edges (upper-triangular
-    order: by owner, then neighbour), then every boundary group's edges, then the front and
-    back triangles.  Face normals point from owner to neighbour, or out of the domain."""
-    from pfem2mpi.mesh import EDGE, neighbours
-    N, Nc = len(gm.points), len(gm.cells)
-    nbr, facet_nodes = neighbours(gm.cells, N)       # facet_nodes: (Nc, 3, 2), sorted
+    Faces: the interior facets (upper-triangular order: by owner, then neighbour), then every
+    boundary group's facets, then (2D) the back and front triangles.  A facet's vertices in
+    simplex.FACES order turn so that the right-hand normal points out of its cell (simplex.py),
+    which is OpenFOAM's rule: from owner to neighbour, or out of the domain.  Returns the
+    patches as (name, first face, number of faces, facet node ids (n, d) or None)."""
+    from pfem2mpi import simplex
+    from pfem2mpi.mesh import boundary_map, neighbours
+    d, N, Nc = gm.dim, len(gm.points), len(gm.cells)
+    nbr, facet_nodes = neighbours(gm.cells, N)
+    bnd = boundary_map(gm, nbr, facet_nodes)
+    F = gm.cells[:, simplex.FACES[d]]                 # (Nc, d + 1, d), oriented out of the cell
+
+    def faces_of(c, k):
+        f = F[c, k]
+        return f if d == 3 else np.stack([f[:, 0], f[:, 1], f[:, 1] + N, f[:, 0] + N], axis=1)
+
     c, k = np.nonzero(nbr >= 0)
-    d = nbr[c, k]
-    keep = c < d                              # each interior edge once, owned by the lower cell
-    c, k, d = c[keep], k[keep], d[keep]
-    order = np.lexsort((d, c))
-    c, k, d = c[order], k[order], d[order]
-    a, b = gm.cells[c, (k + 1) % 3], gm.cells[c, (k + 2) % 3]    # a -> b counter-clockwise in c
-    faces = [np.stack([a, b, b + N, a + N], axis=1)]
-    owner, neigh = [c], d
-    patches = []
-    start = len(c)
-    # boundary edges: find the cell and local edge of each
-    bkeys = {}
-    cb, kb = np.nonzero(nbr < 0)
-    for ci, ki in zip(cb, kb):
-        bkeys[tuple(facet_nodes[ci, ki])] = (ci, ki)
+    keep = c < nbr[c, k]                      # each interior facet once, owned by the lower cell
+    c, k = c[keep], k[keep]
+    order = np.lexsort((nbr[c, k], c))
+    c, k = c[order], k[order]
+    faces, owner, neigh = [faces_of(c, k)], [c], nbr[c, k]
+    patches, start = [], len(c)
     for t, name in enumerate(gm.names):
-        e = np.sort(gm.bedges[gm.btag == t], axis=1)
-        ck = np.array([bkeys[tuple(x)] for x in e])
-        ci, ki = ck[:, 0], ck[:, 1]
-        a, b = gm.cells[ci, (ki + 1) % 3], gm.cells[ci, (ki + 2) % 3]
-        faces.append(np.stack([a, b, b + N, a + N], axis=1))
-        owner.append(ci)
-        patches.append((name, start, len(ci), a, b))
-        start += len(ci)
-    tri_back = gm.cells[:, [0, 2, 1]]
-    tri_front = gm.cells + N
-    owner += [np.arange(Nc), np.arange(Nc)]
-    patches.append(("frontAndBack", start, 2 * Nc, None, None))
+        cb, kb = np.nonzero(bnd == t)
+        faces.append(faces_of(cb, kb))
+        owner.append(cb)
+        patches.append((name, start, len(cb), F[cb, kb]))
+        start += len(cb)
+    if d == 2:
+        faces += [gm.cells[:, [0, 2, 1]], gm.cells + N]
+        owner += [np.arange(Nc), np.arange(Nc)]
+        patches.append(("frontAndBack", start, 2 * Nc, None))
+        pts = np.vstack([np.c_[gm.points, np.zeros(N)], np.c_[gm.points, np.full(N, dz)]])
+    else:
+        pts = gm.points
 
-    pts = np.vstack([np.c_[gm.points, np.zeros(N)], np.c_[gm.points, np.full(N, dz)]])
     pm = os.path.join(out, "constant", "polyMesh")
     write(os.path.join(pm, "points"), "vectorField", "points",
           f"{len(pts)}\n(\n" + "\n".join(f"({x:.15g} {y:.15g} {z:.15g})" for x, y, z in pts) + "\n)\n")
-    lines = [f"4({' '.join(map(str, f))})" for blk in faces for f in blk]
-    lines += [f"3({' '.join(map(str, f))})" for f in np.vstack([tri_back, tri_front])]
+    lines = [f"{len(f)}({' '.join(map(str, f))})" for blk in faces for f in blk]
     write(os.path.join(pm, "faces"), "faceList", "faces", f"{len(lines)}\n(\n" + "\n".join(lines) + "\n)\n")
     own = np.concatenate(owner)
     write(os.path.join(pm, "owner"), "labelList", "owner",
@@ -138,7 +143,7 @@ def polymesh(gm, dz, out):
 
 def boundary_file(out, patches, kinds):
     body = f"{len(patches)}\n(\n"
-    for name, start, nf, _, _ in patches:
+    for name, start, nf, _ in patches:
         typ = "empty" if name == "frontAndBack" else kinds[name]
         body += f"    {name}\n    {{\n        type {typ};\n        nFaces {nf};\n        startFace {start};\n    }}\n"
     write(os.path.join(out, "constant", "polyMesh", "boundary"), "polyBoundaryMesh", "boundary",
@@ -146,42 +151,45 @@ def boundary_file(out, patches, kinds):
 
 
 # ----------------------------------------------------------------------------- the case
-def foam_case(case, gm, out, dt, end, ranks):
-    from pfem2mpi.expr import evaluate
+def vectors(v):
+    """(n, 2) or (n, 3) values as OpenFOAM vectors (z = 0 in 2D)."""
+    return np.c_[v, np.zeros((len(v), 3 - v.shape[1]))]
+
+
+def foam_case(case, gm, out, dt, end, ranks, non_orth=0):
+    from pfem2mpi.expr import evaluate_at, variables
+    d = gm.dim
     dz = 0.1 * float(np.ptp(gm.points[:, 1]))
     patches = polymesh(gm, dz, out)
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
     kinds, U_bc, p_bc = {}, [], []
-    for name, _, nf, a, b in patches:
+    for name, _, nf, facets in patches:
         if name == "frontAndBack":
             U_bc.append(f"    {name} {{ type empty; }}")
             p_bc.append(f"    {name} {{ type empty; }}")
             continue
         bc = case["boundary"][name]
-        mid = 0.5 * (gm.points[a] + gm.points[b])
+        mid = gm.points[facets].mean(axis=1)
         if "velocity" in bc:
-            ex, ey = bc["velocity"]
-            for e in (ex, ey):
-                if isinstance(e, str) and re.search(r"\bt\b", e):
+            for e in bc["velocity"]:
+                if isinstance(e, str) and "t" in variables(e):
                     sys.exit(f"boundary {name}: a time-dependent velocity is not supported here")
-            v = np.stack([evaluate(ex, mid[:, 0], mid[:, 1], 0.0),
-                          evaluate(ey, mid[:, 0], mid[:, 1], 0.0)], axis=1)
+            v = np.stack([evaluate_at(e, mid, 0.0) for e in bc["velocity"]], axis=1)
             wall = not v.any()
             kinds[name] = "wall" if wall else "patch"
-            val = "uniform (0 0 0)" if wall else vec_list(v)
+            val = "uniform (0 0 0)" if wall else vec_list(vectors(v))
             U_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value {val};\n    }}")
             p_bc.append(f"    {name} {{ type zeroGradient; }}")
         else:
             kinds[name] = "patch"
-            pv = evaluate(bc["pressure"], mid[:, 0], mid[:, 1], 0.0) / rho
+            pv = evaluate_at(bc["pressure"], mid, 0.0) / rho
             U_bc.append(f"    {name} {{ type zeroGradient; }}")
             p_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value "
                         f"{scalar_list(pv)};\n    }}")
     boundary_file(out, patches, kinds)
     cc = gm.points[gm.cells].mean(axis=1)
-    ex, ey = case["initial"]["velocity"]
-    U0 = np.stack([evaluate(ex, cc[:, 0], cc[:, 1], 0.0), evaluate(ey, cc[:, 0], cc[:, 1], 0.0)], 1)
-    internal = "uniform (0 0 0)" if not U0.any() else vec_list(U0)
+    U0 = np.stack([evaluate_at(e, cc, 0.0) for e in case["initial"]["velocity"]], 1)
+    internal = "uniform (0 0 0)" if not U0.any() else vec_list(vectors(U0))
     write(os.path.join(out, "0", "U"), "volVectorField", "U",
           f"dimensions [0 1 -1 0 0 0 0];\ninternalField {internal};\nboundaryField\n{{\n"
           + "\n".join(U_bc) + "\n}\n")
@@ -190,17 +198,6 @@ def foam_case(case, gm, out, dt, end, ranks):
           + "\n".join(p_bc) + "\n}\n")
     write(os.path.join(out, "constant", "transportProperties"), "dictionary", "transportProperties",
           f"nu {mu / rho:.12g};\n")
-    fc = case["forces"]
-    lref, uref = fc["reference_length"], fc["reference_velocity"]
-    funcs = ""
-    for b in fc["boundaries"]:
-        funcs += f"""    coeffs_{b}
-    {{
-        type forceCoeffs; libs ("libforces.so"); writeControl timeStep; writeInterval 1;
-        patches ({b}); rho rhoInf; rhoInf {rho}; liftDir (0 1 0); dragDir (1 0 0);
-        CofR (0 0 0); pitchAxis (0 0 1); magUInf {uref}; lRef {lref}; Aref {lref * dz!r};
-    }}
-"""
     write(os.path.join(out, "system", "controlDict"), "dictionary", "controlDict", f"""
 application icoFoam;
 startFrom startTime; startTime 0; stopAt endTime; endTime {end!r};
@@ -210,7 +207,7 @@ writeFormat binary; writePrecision 8; timeFormat general; timePrecision 8;
 runTimeModifiable false;
 functions
 {{
-{funcs}}}
+{function_objects(case, d, dz)}}}
 """)
     write(os.path.join(out, "system", "fvSchemes"), "dictionary", "fvSchemes", """
 ddtSchemes { default Euler; }
@@ -227,11 +224,57 @@ solvers
     pFinal { $p; relTol 0; }
     U { solver smoothSolver; smoother symGaussSeidel; tolerance 1e-06; relTol 0; }
 }
-PISO { nCorrectors 2; nNonOrthogonalCorrectors 0; pRefCell 0; pRefValue 0; }
-""")
+PISO { nCorrectors 2; nNonOrthogonalCorrectors NONORTH; pRefCell 0; pRefValue 0; }
+""".replace("NONORTH", str(non_orth)))
     write(os.path.join(out, "system", "decomposeParDict"), "dictionary", "decomposeParDict",
           f"numberOfSubdomains {ranks};\nmethod simple;\n"
           f"simpleCoeffs {{ n ({ranks} 1 1); delta 0.001; }}\n")
+
+
+def function_objects(case, d, dz):
+    """forceCoeffs on the case's force boundaries (reference area D dz in 2D, the case's
+    forces.reference_area in 3D), probes of p at its pressure_points (z = dz / 2 in 2D)."""
+    rho = case["fluid"]["density"]
+    fc = case["forces"]
+    lref, uref = fc["reference_length"], fc["reference_velocity"]
+    aref = lref * dz if d == 2 else fc["reference_area"]
+    text = ""
+    for b in fc["boundaries"]:
+        text += f"""    coeffs_{b}
+    {{
+        type forceCoeffs; libs ("libforces.so"); writeControl timeStep; writeInterval 1;
+        patches ({b}); rho rhoInf; rhoInf {rho}; liftDir (0 1 0); dragDir (1 0 0);
+        CofR (0 0 0); pitchAxis (0 0 1); magUInf {uref}; lRef {lref}; Aref {aref!r};
+    }}
+"""
+    if fc["pressure_points"]:
+        pts = vectors(np.array(fc["pressure_points"], dtype=float))
+        if d == 2:
+            pts[:, 2] = 0.5 * dz
+        locs = " ".join(f"({x!r} {y!r} {z!r})" for x, y, z in pts)
+        text += f"""    probes
+    {{
+        type probes; libs ("libsampling.so"); writeControl timeStep; writeInterval 1;
+        fields (p); interpolationScheme cellPoint; probeLocations ({locs});
+    }}
+"""
+    return text
+
+
+def read_probes(out):
+    """(t, p (n_t, n_points)) of the probes function object (kinematic p), or None."""
+    base = os.path.join(out, "postProcessing", "probes")
+    if not os.path.isdir(base):
+        return None
+    t, p = [], []
+    for tdir in sorted(os.listdir(base), key=float):
+        with open(os.path.join(base, tdir, "p")) as f:
+            for line in f:
+                if not line.startswith("#") and line.strip():
+                    v = [float(x) for x in line.split()]
+                    t.append(v[0])
+                    p.append(v[1:])
+    return np.array(t), np.array(p)
 
 
 def read_coefficients(out, boundary):
@@ -265,6 +308,11 @@ def main():
     ap.add_argument("--end", type=float, default=None, help="simulated time (default: the case's)")
     ap.add_argument("--co", type=float, default=1.0, help="target max Courant number of icoFoam")
     ap.add_argument("--dt", type=float, default=None, help="icoFoam's dt (default: from --co)")
+    ap.add_argument("--non-orth", type=int, default=0,
+                    help="icoFoam's nNonOrthogonalCorrectors (tetrahedra are far from orthogonal)")
+    ap.add_argument("--settle", type=float, default=0.005,
+                    help="steady cases: report when c_D (and Delta p) stay within this fraction "
+                         "of their final mean")
     ap.add_argument("--pfem2", default=None, help="an existing pfem2mpi run directory to compare")
     ap.add_argument("--set", action="append", default=[], help="case overrides (both codes)")
     ap.add_argument("--out", default=None)
@@ -278,6 +326,7 @@ def main():
 
     from pfem2mpi.config import load_case
     from pfem2mpi.forces import statistics
+    from pfem2mpi import simplex
     from pfem2mpi.mesh import mesh_source, read_gmsh
     case = load_case(a.case, a.set)
     name = case["name"]
@@ -285,15 +334,14 @@ def main():
     os.makedirs(out, exist_ok=True)
     end = a.end or case["time"]["end"]
     gm = read_gmsh(mesh_source(case), case["mesh"]["size_factor"])
-    p = gm.points[gm.cells]
-    h = np.sqrt(np.abs((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
-                       - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])))
+    d = gm.dim
+    h = (math.factorial(d) * np.abs(simplex.signed_measure(gm.points[gm.cells]))) ** (1.0 / d)
     fc = case["forces"]
     # the largest speed in the flow: about 1.5 times the largest boundary speed (DFG: 2.2 / 1.5)
-    from pfem2mpi.expr import evaluate
-    ub = max(float(np.abs(evaluate(e, gm.points[:, 0], gm.points[:, 1], 0.0)).max())
+    from pfem2mpi.expr import evaluate_at
+    ub = max(float(np.abs(evaluate_at(e, gm.points, 0.0)).max())
              for bc in case["boundary"].values() if "velocity" in bc for e in bc["velocity"])
-    dt = a.dt or a.co * 0.5 * float(h.min()) / (1.5 * max(ub, fc["reference_velocity"]))
+    dt = a.dt or a.co * COURANT_H[d] * float(h.min()) / (1.5 * max(ub, fc["reference_velocity"]))
     dt = float(f"{dt:.2g}")
     fdir = os.path.join(out, "foam")
     log = os.path.join(out, "icoFoam.log")
@@ -304,14 +352,14 @@ def main():
         print(f"icoFoam: the run in {fdir} (dt {dt:g}, {foam_wall:.1f} s)", flush=True)
     else:
         shutil.rmtree(fdir, ignore_errors=True)
-        foam_case(case, gm, fdir, dt, end, a.ranks)
+        foam_case(case, gm, fdir, dt, end, a.ranks, a.non_orth)
         foam("checkMesh", fdir, os.path.join(out, "checkMesh.log"))
         if a.ranks > 1:
             foam("decomposePar -force", fdir, os.path.join(out, "decomposePar.log"))
             cmd = f"mpirun -np {a.ranks} icoFoam -parallel"
         else:
             cmd = "icoFoam"
-        print(f"icoFoam: {len(gm.cells)} prisms, dt {dt:g}, t = 0 .. {end:g}, {a.ranks} rank(s)",
+        print(f"icoFoam: {len(gm.cells)} {'prisms' if d == 2 else 'tetrahedra'}, dt {dt:g}, t = 0 .. {end:g}, {a.ranks} rank(s)",
               flush=True)
         foam_wall = foam(cmd, fdir, log)
     co_max = courant(log)
@@ -329,6 +377,7 @@ def main():
         ps = json.load(f)
 
     result = {"case": name, "ranks": a.ranks, "cells": len(gm.cells), "end": end,
+              "cell_kind": "triangles / prisms" if d == 2 else "tetrahedra",
               "date": time.strftime("%Y-%m-%d"), "reference": case.get("reference", {}),
               "icoFoam": {"dt": dt, "max_courant": co_max, "wall_time": foam_wall,
                           "seconds_per_simulated_second": foam_wall / end},
@@ -341,6 +390,19 @@ def main():
                         fc["reference_length"], fc["smooth_time"] or None)
         result["icoFoam"][b] = st
         result["pfem2mpi"][b] = ps["forces"][b]
+        pf = np.genfromtxt(os.path.join(pdir, f"forces_{b}.csv"), delimiter=",", names=True)
+        result["pfem2mpi"][b]["settled"] = settled(pf["time"], pf["cd"], fc["average_from"], a.settle)
+        result["icoFoam"][b]["settled"] = settled(t, cd, fc["average_from"], a.settle)
+    probes = read_probes(fdir)
+    if probes is not None and ps.get("delta_p"):
+        t, p = probes
+        dp = case["fluid"]["density"] * (p[:, 0] - p[:, -1])
+        sel = t >= fc["average_from"]
+        result["icoFoam"]["delta_p"] = {"mean": float(dp[sel].mean()),
+                                        "settled": settled(t, dp, fc["average_from"], a.settle)}
+        pp = np.genfromtxt(os.path.join(pdir, "pressure.csv"), delimiter=",", names=True)
+        result["pfem2mpi"]["delta_p"] = dict(ps["delta_p"], settled=settled(
+            pp["time"], pp["dp"], fc["average_from"], a.settle))
     result["speed_ratio"] = (result["icoFoam"]["seconds_per_simulated_second"]
                              / result["pfem2mpi"]["seconds_per_simulated_second"])
     with open(os.path.join(out, "compare.json"), "w") as f:
@@ -350,6 +412,14 @@ def main():
         f.write(md + "\n")
     print(md)
     return 0
+
+
+def settled(t, v, t_from, tol):
+    """The first time after which v stays within tol (relative) of its mean over t >= t_from."""
+    t, v = np.asarray(t), np.asarray(v)
+    target = v[t >= t_from].mean()
+    off = np.flatnonzero(np.abs(v - target) > tol * abs(target))
+    return float(t[0]) if not len(off) else float(t[min(off[-1] + 1, len(t) - 1)])
 
 
 def table(r, bodies):
@@ -367,7 +437,7 @@ def table(r, bodies):
             return f"{v:.4f} ({100 * (v - x) / x:+.1f}%)"
         return f"{v:.4f}"
 
-    lines = [f"{r['case']}: {r['cells']} triangles / prisms, {r['ranks']} rank(s), t = 0 .. {r['end']:g}, "
+    lines = [f"{r['case']}: {r['cells']} {r['cell_kind']}, {r['ranks']} rank(s), t = 0 .. {r['end']:g}, "
              f"{r['date']}", "",
              "| | reference | pfem2mpi | icoFoam |", "|---|---|---|---|",
              f"| dt | | {P['dt']:g} | {F['dt']:g} |",
@@ -375,9 +445,18 @@ def table(r, bodies):
              f"| wall time per simulated second (s) | | {P['seconds_per_simulated_second']:.1f} | "
              f"{F['seconds_per_simulated_second']:.1f} |"]
     for b in bodies:
-        for k in ("cd_mean", "cd_max", "cd_amplitude", "cl_max", "cl_amplitude", "strouhal"):
+        for k in ("cd_mean", "cd_max", "cd_amplitude", "cl_mean", "cl_max", "cl_amplitude",
+                  "strouhal"):
             refv = ref.get(k, "")
-            lines.append(f"| {b}: {k} | {refv} | {cell(P[b].get(k), k)} | {cell(F[b].get(k), k)} |")
+            if P[b].get(k) is not None or F[b].get(k) is not None:
+                lines.append(f"| {b}: {k} | {refv} | {cell(P[b].get(k), k)} | {cell(F[b].get(k), k)} |")
+        if "settled" in F[b]:
+            lines.append(f"| {b}: c_D settled at t | | {P[b]['settled']:g} | {F[b]['settled']:g} |")
+    if "delta_p" in F:
+        lines.append(f"| delta_p | {ref.get('delta_p', '')} | {cell(P['delta_p']['mean'], 'delta_p')} | "
+                     f"{cell(F['delta_p']['mean'], 'delta_p')} |")
+        lines.append(f"| delta_p settled at t | | {P['delta_p']['settled']:g} | "
+                     f"{F['delta_p']['settled']:g} |")
     lines += ["", f"speed ratio (icoFoam time / pfem2mpi time per simulated second): "
                   f"{r['speed_ratio']:.2f}"]
     return "\n".join(lines)

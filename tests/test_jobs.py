@@ -4,9 +4,11 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
+from pfem2mpi import simplex
 
 
 def scaling(*args):
@@ -90,25 +92,63 @@ def test_soak_script_counts_runs_and_killed_runs(tmp_path):
     assert last.startswith("soak: 0 failures of 3 runs (") and "killed runs" in last, last
 
 
-def test_icofoam_polymesh_of_a_triangle_mesh(cavity_gm, tmp_path, monkeypatch):
-    """jobs/icofoam_compare.py writes the prism mesh itself (no OpenFOAM needed for that part):
-    every interior edge once, every named boundary edge once, two triangles per cell; each
-    face's owner is a cell that holds its edge."""
+def read_polymesh(pm):
+    """points, faces (lists of node ids), owner, neighbour of an ascii polyMesh."""
+    def body(name):
+        text = (pm / name).read_text()
+        text = text[text.index("\n", text.index("}")) + 1:]
+        n = int(text.split()[0])
+        return n, text[text.index("(") + 1:text.rindex(")")]
+    _, t = body("points")
+    pts = np.array([[float(v) for v in r.split()] for r in t.replace("(", " ").split(")") if r.strip()])
+    _, t = body("faces")
+    faces = [[int(v) for v in r.split("(")[1].split()] for r in t.split(")") if "(" in r]
+    own = np.array(body("owner")[1].split(), dtype=int)
+    nei = np.array(body("neighbour")[1].split(), dtype=int)
+    return pts, faces, own, nei
+
+
+def face_area_vector(x):
+    """Area vector of a planar or nearly planar polygon (right-hand rule)."""
+    c = x.mean(axis=0)
+    return 0.5 * sum(np.cross(x[i] - c, x[(i + 1) % len(x)] - c) for i in range(len(x)))
+
+
+@pytest.mark.parametrize("kind, params, dz", [("cavity", {"size": 0.1, "wall_size": 0.1}, 0.1),
+                                              ("cavity3d", {"size": 0.25}, None)])
+def test_icofoam_polymesh_is_closed_and_oriented(mesh_dir, tmp_path, monkeypatch, kind, params, dz):
+    """jobs/icofoam_compare.py writes the OpenFOAM mesh itself (no OpenFOAM needed for that
+    part): prisms from triangles, the tetrahedra themselves in 3D.  Every interior facet once,
+    every named boundary facet once (2D: two triangles per cell more); interior faces ordered
+    by owner then neighbour with owner < neighbour; and every cell closed, its faces' area
+    vectors pointing out of it (owner) or into it (neighbour): they sum to zero per cell, and
+    each points from the owner's centre towards the face."""
     monkeypatch.syspath_prepend(os.path.join(ROOT, "jobs"))
     import icofoam_compare
-    gm = cavity_gm
-    patches = icofoam_compare.polymesh(gm, 0.1, str(tmp_path))
-    Nc = len(gm.cells)
-    edges = {tuple(sorted(e)) for c in gm.cells for e in ((c[0], c[1]), (c[1], c[2]), (c[2], c[0]))}
-    n_interior = len(edges) - len(gm.bedges)
-    sizes = {name: nf for name, _, nf, _, _ in patches}
-    assert sizes["frontAndBack"] == 2 * Nc
+    from conftest import global_mesh
+    gm = global_mesh(mesh_dir, kind, **params)
+    d, Nc = gm.dim, len(gm.cells)
+    patches = icofoam_compare.polymesh(gm, dz, str(tmp_path))
+    facets = {tuple(sorted(f)) for c in gm.cells for f in c[simplex.FACES[d]]}
+    n_interior = len(facets) - len(gm.bedges)
+    sizes = {name: nf for name, _, nf, _ in patches}
     assert sum(v for k, v in sizes.items() if k != "frontAndBack") == len(gm.bedges)
+    assert sizes.get("frontAndBack", 0) == (2 * Nc if d == 2 else 0)
     assert patches[0][1] == n_interior                      # boundary faces start after them
-    pm = tmp_path / "constant" / "polyMesh"
-    text = (pm / "faces").read_text()
-    n_faces = int(text[text.index("\n", text.index("}")) + 1:].split()[0])
-    assert n_faces == n_interior + len(gm.bedges) + 2 * Nc
+    pts, faces, own, nei = read_polymesh(tmp_path / "constant" / "polyMesh")
+    assert len(faces) == len(own) == n_interior + len(gm.bedges) + (2 * Nc if d == 2 else 0)
+    assert len(nei) == n_interior and (own[:n_interior] < nei).all()
+    assert (np.diff(own[:n_interior] * Nc + nei) > 0).all()
+    S = np.array([face_area_vector(pts[f]) for f in faces])
+    fc = np.array([pts[f].mean(axis=0) for f in faces])
+    corners = gm.cells if d == 3 else np.hstack([gm.cells, gm.cells + len(gm.points)])
+    centre = pts[corners].mean(axis=1)
+    closure = np.zeros((Nc, 3))
+    np.add.at(closure, own, S)
+    np.add.at(closure, nei, -S[:n_interior])
+    scale = np.abs(S).max()
+    assert np.abs(closure).max() < 1e-12 * scale
+    assert (np.einsum("fa,fa->f", S, fc - centre[own]) > 0).all()
 
 
 @pytest.mark.mpi
