@@ -203,7 +203,7 @@ application icoFoam;
 startFrom startTime; startTime 0; stopAt endTime; endTime {end!r};
 deltaT {dt!r};
 writeControl runTime; writeInterval {end!r}; purgeWrite 1;
-writeFormat binary; writePrecision 8; timeFormat general; timePrecision 8;
+writeFormat ascii; writePrecision 10; timeFormat general; timePrecision 8;
 runTimeModifiable false;
 functions
 {{
@@ -294,6 +294,52 @@ def read_coefficients(out, boundary):
                         rows.append(dict(zip(header, map(float, line.split()))))
     t = np.array([r["Time"] for r in rows])
     return t, np.array([r["Cd"] for r in rows]), np.array([r["Cl"] for r in rows])
+
+
+def foam_velocity(fdir, ranks):
+    """icoFoam's last cell velocities (Nc, 3) in the mesh's cell order (reconstructed from the
+    processor directories after a parallel run) and their time."""
+    if ranks > 1:
+        foam("reconstructPar -latestTime", fdir, os.path.join(fdir, "reconstructPar.log"))
+    times = [x for x in os.listdir(fdir) if re.fullmatch(r"[0-9.eE+-]+", x) and float(x) > 0]
+    last = max(times, key=float)
+    text = open(os.path.join(fdir, last, "U")).read()
+    body = text[text.index("internalField"):]
+    n = int(body.split("List<vector>")[1].split()[0])
+    vals = re.findall(r"\(([^()]*)\)", body[body.index("(", body.index("List<vector>")) + 1:])[:n]
+    return np.array([[float(v) for v in r.split()] for r in vals]), float(last)
+
+
+def courant_history(log):
+    """(t, mean Courant number) of every icoFoam step."""
+    text = open(log).read()
+    t = [float(m) for m in re.findall(r"^Time = (\S+)", text, re.M)]
+    co = [float(m) for m in re.findall(r"Courant Number mean: (\S+) max:", text)]
+    n = min(len(t), len(co))
+    return np.array(t[:n]), np.array(co[:n])
+
+
+def compare_fields(gm, fdir, pdir, ranks, uref, t_from, tol):
+    """Cases without forces: the final velocity fields against each other (pfem2mpi's P1 field at
+    the cell centroids, where a tetrahedron's P1 value is the mean of its vertices', against
+    icoFoam's cell values; volume-weighted rms and max of the difference over uref), and when
+    each code's mean Courant / CFL number settles (within tol of its mean over t >= t_from)."""
+    from pfem2mpi import simplex
+    from pfem2mpi.io import read_fields
+    uf, tf = foam_velocity(fdir, ranks)
+    pf = read_fields(pdir)
+    up = vectors(pf["velocity"][gm.cells].mean(axis=1))
+    w = np.abs(simplex.signed_measure(gm.points[gm.cells]))
+    du = np.linalg.norm(up - uf, axis=1)
+    t_co, co = courant_history(os.path.join(os.path.dirname(fdir), "icoFoam.log"))
+    steps = np.genfromtxt(os.path.join(pdir, "steps.csv"), delimiter=",", names=True)
+    return {"time": [pf["time"], tf],
+            "velocity_difference_rms": float(np.sqrt((w * du ** 2).sum() / w.sum()) / uref),
+            "velocity_difference_max": float(du.max() / uref),
+            "speed_rms": [float(np.sqrt((w * (up ** 2).sum(1)).sum() / w.sum()) / uref),
+                          float(np.sqrt((w * (uf ** 2).sum(1)).sum() / w.sum()) / uref)],
+            "settled": [settled(steps["time"], steps["cfl_mean"], t_from, tol),
+                        settled(t_co, co, t_from, tol)]}
 
 
 def courant(log):
@@ -393,6 +439,9 @@ def main():
         pf = np.genfromtxt(os.path.join(pdir, f"forces_{b}.csv"), delimiter=",", names=True)
         result["pfem2mpi"][b]["settled"] = settled(pf["time"], pf["cd"], fc["average_from"], a.settle)
         result["icoFoam"][b]["settled"] = settled(t, cd, fc["average_from"], a.settle)
+    if not fc["boundaries"]:
+        t_from = fc["average_from"] or 0.8 * end
+        result["fields"] = compare_fields(gm, fdir, pdir, a.ranks, ub, t_from, a.settle)
     probes = read_probes(fdir)
     if probes is not None and ps.get("delta_p"):
         t, p = probes
@@ -457,6 +506,12 @@ def table(r, bodies):
                      f"{cell(F['delta_p']['mean'], 'delta_p')} |")
         lines.append(f"| delta_p settled at t | | {P['delta_p']['settled']:g} | "
                      f"{F['delta_p']['settled']:g} |")
+    if "fields" in r:
+        f = r["fields"]
+        lines += [f"| rms speed / U at t = {f['time'][0]:g} | | {f['speed_rms'][0]:.4f} | {f['speed_rms'][1]:.4f} |",
+                  f"| mean CFL / Courant settled at t | | {f['settled'][0]:g} | {f['settled'][1]:g} |",
+                  "", f"velocity difference pfem2mpi - icoFoam over the cells (volume-weighted rms, "
+                      f"max) / U: {f['velocity_difference_rms']:.4f}, {f['velocity_difference_max']:.4f}"]
     lines += ["", f"speed ratio (icoFoam time / pfem2mpi time per simulated second): "
                   f"{r['speed_ratio']:.2f}"]
     return "\n".join(lines)
