@@ -2,27 +2,35 @@
 
     .venv/bin/python jobs/icofoam_compare.py cases/dfg_2d2.toml --ranks 2
     .venv/bin/python jobs/icofoam_compare.py cases/dfg_2d2.toml --ranks 2 --pfem2 results/dfg_2d2
+    .venv/bin/python jobs/icofoam_compare.py cases/dfg_3d1z.toml --ranks 2 --end 4 \
+        --set forces.average_from=3.0 --non-orth 1
+    .venv/bin/python jobs/icofoam_compare.py cases/cavity3d_re100.toml --ranks 2 --dt 0.005 --non-orth 1
 
 OpenFOAM: Debian's package (`sudo apt-get install openfoam`, OpenFOAM v1912); without it the
 script says so and exits with status 0.
 
 What it does
-1. The case's gmsh mesh (the same file pfem2mpi reads) becomes a one-cell-thick OpenFOAM
-   polyMesh of prisms, written directly from the triangles (front and back patches `empty`,
-   the other patches named as the gmsh physical groups); `checkMesh` must pass.
+1. The case's gmsh mesh (the same file pfem2mpi reads) becomes an OpenFOAM polyMesh, written
+   directly: in 3D the tetrahedra themselves, in 2D a one-cell-thick layer of prisms from the
+   triangles (front and back patches `empty`); the other patches are named as the gmsh
+   physical groups; `checkMesh` must pass.
 2. Boundary and initial conditions come from the case file: a velocity boundary is fixedValue
    (the expression evaluated at the face centres; time-dependent ones are not supported), a
    pressure boundary is fixedValue p (kinematic, p / rho) with zeroGradient U.
-3. icoFoam as the paper ran it: Euler in time, Gauss linear, 2 PISO correctors, tolerance 1e-6
+3. icoFoam as the paper ran it: Euler in time, Gauss linear, 2 PISO correctors
+   (--non-orth non-orthogonal correctors, 0 by default; tetrahedra want 1), tolerance 1e-6
    (GAMG for p, symGaussSeidel for U), dt set for a max Courant number about 1 (--co; the
-   measured maximum is reported), forceCoeffs on the case's force boundaries, decomposed with
-   `simple` (equal cell counts in x slabs; Debian's build has no scotch) and run with
+   estimate is rough, the measured maximum is reported; --dt sets it), forceCoeffs on the
+   case's force boundaries and probes of p at its pressure_points, decomposed with `simple`
+   (equal cell counts in x slabs; Debian's build has no scotch) and run with
    `mpirun -np N icoFoam -parallel`.
 4. pfem2mpi on the same mesh and ranks (or an existing run directory with --pfem2).
 5. Both force histories go through pfem2mpi's own statistics (forces.statistics, the same
    window and smoothing) and are printed side by side against the case's reference values, with
-   the wall time per simulated second and the speed ratio.  Written to --out: compare.json and
-   compare.md, and the OpenFOAM case in foam/.
+   the wall time per simulated second and the speed ratio; steady cases also get Delta p and
+   the time from which c_D and Delta p stay within --settle of their final means.  A case
+   without forces (the lid-driven cube) compares the final velocity fields cell by cell.
+   Written to --out: compare.json and compare.md, and the OpenFOAM case in foam/.
 """
 import argparse
 import json
