@@ -109,10 +109,9 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     return summary
 
 
-def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,
-          max_wall_time):
-    """The initial (or restored) state, the run directory's logs, the time loop and the
-    summary."""
+def starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say):
+    """The initial state, or the one restored from the checkpoint ck_path with the logs it
+    holds (dict on every rank; empty for a fresh start)."""
     hist = None
     if restart is not None:
         on_root(comm, checkpoint.check_mesh, ck_path, ck_attrs, mesh)
@@ -127,38 +126,112 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
             f"{ck_attrs['ranks']} rank(s))")
     else:
         s = solver.initial_state()
-    hist = comm.bcast(hist, root=0) or {}
-    on_root(comm, io.prepare, out_dir, case)
-    say(f"pfem2mpi: {case['name']}: {mesh.n_cells} cells, {mesh.n_nodes} nodes, "
-        f"{comm.allreduce(len(s.parts))} particles, {comm.size} rank(s), dt = {solver.dt}")
+    return s, comm.bcast(hist, root=0) or {}
 
-    fc = case["forces"]
-    rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
-    # force coefficients: 2 F / (rho U^2 L) in 2D (per unit depth), 2 F / (rho U^2 A) in 3D
-    d = mesh.dim
-    qref = 0.5 * rho * fc["reference_velocity"] ** 2 * (fc["reference_length"] if d == 2
-                                                          else fc["reference_area"])
-    bodies = {b: ForceBoundary(mesh, mesh.boundary_nodes(b)) for b in fc["boundaries"]}
-    probes = (PressureProbes(mesh, fc["pressure_points"], case.get("source", "the case"))
-              if fc["pressure_points"] else None)
-    logs = on_root(comm, lambda: dict(
-        {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}"), d) for b in bodies},
-        steps=io.StepLog(out_dir, hist.get("steps")),
-        **({"pressure": io.PressureLog(out_dir, len(probes.points), hist.get("pressure"))}
-           if probes else {}))) or {}
-    dp_hist = [(r[1], r[4]) for r in hist.get("pressure", [])] if probes and len(probes.points) == 2 else []
-    icd = io.FORCE_HEADER[d].index("cd")
-    history = {b: [(r[1], r[icd], r[icd + 1]) for r in hist.get(f"forces_{b}", [])] for b in bodies}
-    cfl_rows = hist.get("steps", np.zeros((0, 5)))
-    cfl_max = float(np.max(cfl_rows[:, 2])) if len(cfl_rows) else 0.0
-    cfl_hist = list(cfl_rows[:, 3])
 
-    dt, end = solver.dt, case["time"]["end"]
-    nsteps = s.step + max(int(round((end - s.t) / dt)), 0)
+class Records:
+    """What a run records every step: the forces on the case's boundaries, the pressure at its
+    points, the CFL numbers; the CSV logs (rank 0) and the histories of the summary continue
+    those of a restart (hist)."""
+
+    def __init__(self, comm, case, mesh, out_dir, hist):
+        self.comm, self.case = comm, case
+        fc = case["forces"]
+        d = mesh.dim
+        self.rho, self.mu = case["fluid"]["density"], case["fluid"]["viscosity"]
+        # force coefficients: 2 F / (rho U^2 L) in 2D (per unit depth), 2 F / (rho U^2 A) in 3D
+        self.qref = 0.5 * self.rho * fc["reference_velocity"] ** 2 * (
+            fc["reference_length"] if d == 2 else fc["reference_area"])
+        self.bodies = {b: ForceBoundary(mesh, mesh.boundary_nodes(b)) for b in fc["boundaries"]}
+        self.probes = (PressureProbes(mesh, fc["pressure_points"], case.get("source", "the case"))
+                       if fc["pressure_points"] else None)
+        probes = self.probes
+        self.logs = on_root(comm, lambda: dict(
+            {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}"), d) for b in self.bodies},
+            steps=io.StepLog(out_dir, hist.get("steps")),
+            **({"pressure": io.PressureLog(out_dir, len(probes.points), hist.get("pressure"))}
+               if probes else {}))) or {}
+        self.dp_hist = ([(r[1], r[4]) for r in hist.get("pressure", [])]
+                        if probes and len(probes.points) == 2 else [])
+        icd = io.FORCE_HEADER[d].index("cd")
+        self.history = {b: [(r[1], r[icd], r[icd + 1]) for r in hist.get(f"forces_{b}", [])]
+                        for b in self.bodies}
+        cfl_rows = hist.get("steps", np.zeros((0, 5)))
+        self.cfl_max = float(np.max(cfl_rows[:, 2])) if len(cfl_rows) else 0.0
+        self.cfl_hist = list(cfl_rows[:, 3])
+
+    def add(self, s, V0, dt, cmax, cmean, alive):
+        """Record step s.step (V0: the velocity before it, for the forces' rho dV/dt)."""
+        root = self.comm.rank == 0
+        for b, body in self.bodies.items():
+            f = body.force(s.V.a, V0, s.p.a[:, 0], self.rho, self.mu, dt)
+            self.history[b].append((s.t, f[0] / self.qref, f[1] / self.qref))
+            if root:
+                self.logs[f"forces_{b}"].add(s.step, s.t, *f, *(f / self.qref))
+        if self.probes:
+            pv = self.probes.values(s.p.a[:, 0])
+            dp = [pv[0] - pv[1]] if len(pv) == 2 else []
+            self.dp_hist += [(s.t, dp[0])] if dp else []
+            if root:
+                self.logs["pressure"].add(s.step, s.t, *pv, *dp)
+        if (cmax > PATH_CFL >= self.cfl_max and self.case["solver"]["pressure_gradient"] == "path"
+                and root):          # a warning: printed even with --quiet
+            print(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."
+                  f"pressure_gradient = 'path' grows grid-scale waves above a max CFL of "
+                  f"about {PATH_CFL:g}; consider 'trapezoidal' (see solver.py)",
+                  file=sys.stderr, flush=True)
+        self.cfl_max = max(self.cfl_max, cmax)
+        self.cfl_hist.append(cmean)
+        if root:
+            self.logs["steps"].add(s.step, s.t, cmax, cmean, alive)
+
+    def progress(self, s, cmax, cmean, alive, seconds_per_step):
+        forces = "  ".join(f"{b}: cd {h[-1][1]:+.4f} cl {h[-1][2]:+.4f}"
+                           for b, h in self.history.items())
+        return (f"step {s.step:6d}  t {s.t:9.4f}  CFL max {cmax:5.2f} mean {cmean:5.3f}  "
+                f"particles {alive}  {seconds_per_step:6.3f} s/step  {forces}")
+
+    def close(self):
+        for lg in self.logs.values():
+            lg.close()
+
+
+def blown_up(s, problem, good, save, out_dir):
+    """The RunError of a step that failed the health check; saves the last good state first
+    (good: its snapshot, or None when the run keeps no checkpoints)."""
+    bad_step, bad_t = s.step, s.t
+    note = ""
+    if good is not None:
+        s.restore(good)
+        save()
+        note = (f"; the last good step {s.step} (t = {s.t:.6g}) is saved in "
+                f"{checkpoint.directory(out_dir)}")
+    hint = (" (the run blew up: try a smaller time.dt)"
+            if ("finite" in problem or "CFL" in problem) else "")
+    return RunError(f"stopped at step {bad_step}, t = {bad_t:.6g}: {problem}{hint}{note}")
+
+
+def last_step(case, s, dt, max_steps):
+    """The step the run ends after: the case's end time, time.max_steps, --max-steps."""
+    nsteps = s.step + max(int(round((case["time"]["end"] - s.t) / dt)), 0)
     if case["time"]["max_steps"]:
         nsteps = min(nsteps, case["time"]["max_steps"])
     if max_steps is not None:
         nsteps = min(nsteps, s.step + max_steps)
+    return nsteps
+
+
+def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,
+          max_wall_time):
+    """The initial (or restored) state, the run directory's logs, the time loop and the
+    summary."""
+    s, hist = starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say)
+    on_root(comm, io.prepare, out_dir, case)
+    say(f"pfem2mpi: {case['name']}: {mesh.n_cells} cells, {mesh.n_nodes} nodes, "
+        f"{comm.allreduce(len(s.parts))} particles, {comm.size} rank(s), dt = {solver.dt}")
+    rec = Records(comm, case, mesh, out_dir, hist)
+    dt = solver.dt
+    nsteps = last_step(case, s, dt, max_steps)
     ck = case["checkpoint"]
     out_every = case["output"]["every"]
     # fields.h5/.xdmf: every output.every steps, and the final fields in any case
@@ -185,64 +258,35 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
         if hook and hook[0] == "kill_in_checkpoint" and hook[1] == s.step and comm.rank == hook[2]:
             kill = lambda stage: os.kill(os.getpid(), signal.SIGKILL)   # noqa: E731
         with solver.timer("checkpoint"):
-            path, ck_seconds = checkpoint.write(comm, out_dir, mesh, solver, s, case, logs,
+            path, ck_seconds = checkpoint.write(comm, out_dir, mesh, solver, s, case, rec.logs,
                                                 ck["keep"], hook=kill)
         ck_last = s.step
         say(f"checkpoint {path} ({ck_seconds:.2f} s)")
+
+    def provoked(name):          # a fault the tests ask for after this step, on one rank
+        return hook and hook[0] == name and hook[1] == s.step and comm.rank == hook[2]
 
     try:
         while s.step < nsteps:
             t_step = time.perf_counter()
             good = s.snapshot() if keep_good else None
             V0 = solver.step(s)
-            if hook and hook[0] == "nan" and hook[1] == s.step and comm.rank == hook[2]:
+            if provoked("nan"):
                 s.V.a[0] = np.nan
             problem, cmax, cmean, alive = solver.health(s, case["time"]["max_cfl"])
             if problem is not None:
-                bad_step, bad_t = s.step, s.t
-                note = ""
-                if good is not None:
-                    s.restore(good)
-                    save()
-                    note = (f"; the last good step {s.step} (t = {s.t:.6g}) is saved in "
-                            f"{checkpoint.directory(out_dir)}")
-                hint = (" (the run blew up: try a smaller time.dt)"
-                        if ("finite" in problem or "CFL" in problem) else "")
-                raise RunError(f"stopped at step {bad_step}, t = {bad_t:.6g}: {problem}{hint}{note}")
+                raise blown_up(s, problem, good, save, out_dir)
             with solver.timer("forces"):
-                for b, body in bodies.items():
-                    f = body.force(s.V.a, V0, s.p.a[:, 0], rho, mu, dt)
-                    history[b].append((s.t, f[0] / qref, f[1] / qref))
-                    if comm.rank == 0:
-                        logs[f"forces_{b}"].add(s.step, s.t, *f, *(f / qref))
-                if probes:
-                    pv = probes.values(s.p.a[:, 0])
-                    dp = [pv[0] - pv[1]] if len(pv) == 2 else []
-                    dp_hist += [(s.t, dp[0])] if dp else []
-                    if comm.rank == 0:
-                        logs["pressure"].add(s.step, s.t, *pv, *dp)
-            if (cmax > PATH_CFL >= cfl_max and case["solver"]["pressure_gradient"] == "path"
-                    and comm.rank == 0):          # a warning: printed even with --quiet
-                print(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."
-                      f"pressure_gradient = 'path' grows grid-scale waves above a max CFL of "
-                      f"about {PATH_CFL:g}; consider 'trapezoidal' (see solver.py)",
-                      file=sys.stderr, flush=True)
-            cfl_max = max(cfl_max, cmax)
-            cfl_hist.append(cmean)
-            if comm.rank == 0:
-                logs["steps"].add(s.step, s.t, cmax, cmean, alive)
+                rec.add(s, V0, dt, cmax, cmean, alive)
             if s.step % case["output"]["progress_every"] == 0 or s.step == nsteps:
-                el = time.perf_counter() - loop0
-                forces = "  ".join(f"{b}: cd {h[-1][1]:+.4f} cl {h[-1][2]:+.4f}"
-                                   for b, h in history.items())
-                say(f"step {s.step:6d}  t {s.t:9.4f}  CFL max {cmax:5.2f} mean {cmean:5.3f}  "
-                    f"particles {alive}  {el / (s.step - first_step):6.3f} s/step  {forces}")
+                say(rec.progress(s, cmax, cmean, alive,
+                                 (time.perf_counter() - loop0) / (s.step - first_step)))
             if out_every and s.step % out_every == 0:
                 with solver.timer("output"):
                     series.write(s)
-            if hook and hook[0] == "signal" and hook[1] == s.step and comm.rank == hook[2]:
+            if provoked("signal"):
                 os.kill(os.getpid(), signal.SIGTERM)
-            if hook and hook[0] == "raise" and hook[1] == s.step and comm.rank == hook[2]:
+            if provoked("raise"):
                 raise RuntimeError(f"test hook: rank {comm.rank} raises after step {s.step}")
             stopped = stopper.check(time.perf_counter() - t_step, ck_seconds)
             if (ck["every"] and s.step % ck["every"] == 0) or stopped:
@@ -258,17 +302,16 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
                 series.write(s)
     finally:
         stopper.restore()
-        for lg in logs.values():
-            lg.close()
+        rec.close()
 
     loop_time = time.perf_counter() - loop0
-    summary = summarise(comm, case, mesh, solver, s, history, dp_hist, (cfl_max, cfl_hist),
-                        (wall0, loop_time), first_step, substeps0,
+    summary = summarise(comm, case, mesh, solver, s, rec.history, rec.dp_hist,
+                        (rec.cfl_max, rec.cfl_hist), (wall0, loop_time), first_step, substeps0,
                         ck_path if restart is not None else None, stopped)
     if comm.rank == 0:
         io.write_summary(out_dir, summary)
-        if case["output"]["plot"] and bodies:
-            io.plot_forces(out_dir, {b: logs[f"forces_{b}"] for b in bodies})
+        if case["output"]["plot"] and rec.bodies:
+            io.plot_forces(out_dir, {b: rec.logs[f"forces_{b}"] for b in rec.bodies})
     say(report(summary))
     return summary
 
