@@ -37,6 +37,8 @@ class Migrator:
         self.bytes_total = 0
         self.rounds_total = 0
         self.seconds = 0.0       # time spent in exchanges (and waiting for other ranks)
+        self.wait_seconds = 0.0  # of which the estimated wait: the slowest rank's integration
+                                 # time in each round minus this rank's
 
     def local_cell(self, gcell):
         pos = np.searchsorted(self._sorted, gcell)
@@ -93,12 +95,18 @@ class Migrator:
         of the whole set; the caller removes the GONE ones once (with the outflow)."""
         rounds = 0
         while True:
-            integrate(parts)
             t0 = time.perf_counter()
+            integrate(parts)
+            t1 = time.perf_counter()
             sent = self.exchange(parts)
             rounds += 1
-            done = self.comm.allreduce(sent, op=MPI.SUM) == 0
-            self.seconds += time.perf_counter() - t0
+            # one collective for both: is any particle still in flight, and how long did the
+            # slowest rank integrate (the rest of this rank's time here is waiting for it)
+            flags = np.array([sent, t1 - t0], dtype=np.float64)
+            self.comm.Allreduce(MPI.IN_PLACE, flags, op=MPI.MAX)
+            done = flags[0] == 0
+            self.wait_seconds += flags[1] - (t1 - t0)
+            self.seconds += time.perf_counter() - t1
             if done:
                 break
             if rounds > 1000:

@@ -363,7 +363,11 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         "empty_node_projections": comm.allreduce(c.empty_nodes, op=MPI.SUM),
         "empty_node_backtracks_failed": comm.allreduce(c.backtrack_failed, op=MPI.SUM),
         "migration": {"sent": comm.allreduce(solver.migrator.sent_total, op=MPI.SUM),
-                      "rounds": solver.migrator.rounds_total},
+                      "rounds": solver.migrator.rounds_total,
+                      # per rank: seconds in the exchanges, and the part of them spent waiting
+                      # for a slower rank's streamlines (load imbalance, round by round)
+                      "seconds": comm.allgather(solver.migrator.seconds),
+                      "wait_seconds": comm.allgather(solver.migrator.wait_seconds)},
         "halo": halo(comm, mesh, solver.migrator, s.step - first_step),
         "load_balance": {   # per rank: owned cells, particles, sub-steps, streamline compute time
             "cells": comm.allgather(mesh.n_own_cells),

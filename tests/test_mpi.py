@@ -108,6 +108,11 @@ def test_particle_balance_exact(runs, n):
     assert bal["outflow"] > 0
     if n > 1:   # particles really crossed between ranks
         assert runs[n]["summary"]["migration"]["sent"] > 0
+        mig = runs[n]["summary"]["migration"]
+        assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n
+        assert min(mig["wait_seconds"]) >= 0.0      # the slowest rank's time minus one's own
+    else:       # one rank waits for no one: exactly zero
+        assert runs[n]["summary"]["migration"]["wait_seconds"] == [0.0]
 
 
 DMPLEX_CHECK = """
