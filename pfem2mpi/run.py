@@ -391,9 +391,13 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         sel = t >= fc["average_from"]
         summary["delta_p"] = {"mean": float(dp[sel].mean()) if sel.any() else None,
                               "last": float(dp[-1]), "window": [fc["average_from"], float(t[-1])]}
+    taken = comm.allreduce(c.substeps - substeps0, op=MPI.SUM)
     summary["substeps_per_second_per_core"] = (   # this run's sub-steps over this run's seconds
-        comm.allreduce(c.substeps - substeps0, op=MPI.SUM)
-        / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
+        taken / max(comm.size * max(secs["II_streamlines"] - secs["II_migration"], 1e-9), 1e-9))
+    # the same over the kernel's own time (without stage II's bookkeeping: sub-step counts,
+    # cell forms, compaction, sorting), summed over the ranks
+    summary["substeps_per_second_per_core_kernel"] = (
+        taken / max(comm.allreduce(c.kernel_seconds, op=MPI.SUM), 1e-9))
     return summary
 
 

@@ -238,6 +238,7 @@ class State:
 class Counters:
     seconds: dict = field(default_factory=lambda: {s: 0.0 for s in STAGES})
     substeps: int = 0
+    kernel_seconds: float = 0.0  # inside the streamline kernel alone (part of II_streamlines)
     overruns: int = 0
     empty_nodes: int = 0
     backtrack_failed: int = 0
@@ -473,10 +474,12 @@ class Solver:
             forms = P.cell_forms(np.hstack([Vs, As]), mesh.cells, mesh.bary)
 
             def integrate(pp):
+                t0 = time.perf_counter()
                 taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
                                        As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
                                        self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time,
                                        forms=forms)
+                self.counters.kernel_seconds += time.perf_counter() - t0
                 self.counters.substeps += taken
                 self.counters.overruns += over
 

@@ -113,6 +113,11 @@ def test_particle_balance_exact(runs, n):
         assert min(mig["wait_seconds"]) >= 0.0      # the slowest rank's time minus one's own
     else:       # one rank waits for no one: exactly zero
         assert runs[n]["summary"]["migration"]["wait_seconds"] == [0.0]
+    # the kernel's own rate: its seconds are a part of stage II's on every rank
+    s = runs[n]["summary"]
+    assert 0 < s["substeps_per_second_per_core_kernel"] < float("inf")
+    if n == 1:
+        assert s["substeps_per_second_per_core_kernel"] >= s["substeps_per_second_per_core"]
 
 
 DMPLEX_CHECK = """
