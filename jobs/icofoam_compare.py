@@ -18,7 +18,7 @@ What it does
    (the expression evaluated at the face centres; time-dependent ones are not supported), a
    pressure boundary is fixedValue p (kinematic, p / rho) with zeroGradient U.
 3. icoFoam as the paper ran it: Euler in time, Gauss linear, 2 PISO correctors
-   (--non-orth non-orthogonal correctors, 0 by default; tetrahedra want 1), tolerance 1e-6
+   (--non-orth non-orthogonal correctors: 0 for 2D prisms, 1 for tetrahedra), tolerance 1e-6
    (GAMG for p, symGaussSeidel for U), dt set for a max Courant number about 1 (--co; the
    estimate is rough, the measured maximum is reported; --dt sets it), forceCoeffs on the
    case's force boundaries and probes of p at its pressure_points, decomposed with `simple`
@@ -319,12 +319,12 @@ def foam_velocity(fdir, ranks):
 
 
 def courant_history(log):
-    """(t, mean Courant number) of every icoFoam step."""
+    """(t, mean, max Courant number) of every icoFoam step, from its log."""
     text = open(log).read()
     t = [float(m) for m in re.findall(r"^Time = (\S+)", text, re.M)]
-    co = [float(m) for m in re.findall(r"Courant Number mean: (\S+) max:", text)]
+    co = np.array(re.findall(r"Courant Number mean: (\S+) max: (\S+)", text), dtype=float)
     n = min(len(t), len(co))
-    return np.array(t[:n]), np.array(co[:n])
+    return np.array(t[:n]), co[:n, 0], co[:n, 1]
 
 
 def compare_fields(gm, fdir, pdir, ranks, uref, t_from, tol):
@@ -339,7 +339,7 @@ def compare_fields(gm, fdir, pdir, ranks, uref, t_from, tol):
     up = vectors(pf["velocity"][gm.cells].mean(axis=1))
     w = np.abs(simplex.signed_measure(gm.points[gm.cells]))
     du = np.linalg.norm(up - uf, axis=1)
-    t_co, co = courant_history(os.path.join(os.path.dirname(fdir), "icoFoam.log"))
+    t_co, co, _ = courant_history(os.path.join(os.path.dirname(fdir), "icoFoam.log"))
     steps = np.genfromtxt(os.path.join(pdir, "steps.csv"), delimiter=",", names=True)
     return {"time": [pf["time"], tf],
             "velocity_difference_rms": float(np.sqrt((w * du ** 2).sum() / w.sum()) / uref),
@@ -350,11 +350,6 @@ def compare_fields(gm, fdir, pdir, ranks, uref, t_from, tol):
                         settled(t_co, co, t_from, tol)]}
 
 
-def courant(log):
-    mx = [float(m.group(2)) for m in re.finditer(r"Courant Number mean: (\S+) max: (\S+)", open(log).read())]
-    return max(mx) if mx else float("nan")
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case")
@@ -362,8 +357,10 @@ def main():
     ap.add_argument("--end", type=float, default=None, help="simulated time (default: the case's)")
     ap.add_argument("--co", type=float, default=1.0, help="target max Courant number of icoFoam")
     ap.add_argument("--dt", type=float, default=None, help="icoFoam's dt (default: from --co)")
-    ap.add_argument("--non-orth", type=int, default=0,
-                    help="icoFoam's nNonOrthogonalCorrectors (tetrahedra are far from orthogonal)")
+    ap.add_argument("--non-orth", type=int, default=None,
+                    help="icoFoam's nNonOrthogonalCorrectors (default: 0 for the prisms of a 2D "
+                         "mesh, 1 for tetrahedra, which are far from orthogonal: max 65-69 "
+                         "degrees on the shipped 3D meshes)")
     ap.add_argument("--settle", type=float, default=0.005,
                     help="steady cases: report when c_D (and Delta p) stay within this fraction "
                          "of their final mean")
@@ -406,7 +403,8 @@ def main():
         print(f"icoFoam: the run in {fdir} (dt {dt:g}, {foam_wall:.1f} s)", flush=True)
     else:
         shutil.rmtree(fdir, ignore_errors=True)
-        foam_case(case, gm, fdir, dt, end, a.ranks, a.non_orth)
+        non_orth = a.non_orth if a.non_orth is not None else (0 if d == 2 else 1)
+        foam_case(case, gm, fdir, dt, end, a.ranks, non_orth)
         foam("checkMesh", fdir, os.path.join(out, "checkMesh.log"))
         if a.ranks > 1:
             foam("decomposePar -force", fdir, os.path.join(out, "decomposePar.log"))
@@ -416,7 +414,8 @@ def main():
         print(f"icoFoam: {len(gm.cells)} {'prisms' if d == 2 else 'tetrahedra'}, dt {dt:g}, t = 0 .. {end:g}, {a.ranks} rank(s)",
               flush=True)
         foam_wall = foam(cmd, fdir, log)
-    co_max = courant(log)
+    co = courant_history(log)[2]
+    co_max = float(co.max()) if len(co) else float("nan")
 
     if a.pfem2:
         pdir = a.pfem2

@@ -167,3 +167,16 @@ def test_solver_benchmark_script_writes_its_table(tmp_path):
     iterations = [float(c[6]) for c in rows]
     assert iterations[0] == 1.0 and iterations[1] > 1.0       # one LU application; CG iterates
     assert rows[0][1] == rows[1][1] and int(rows[0][1]) > 100  # the same mesh, its cell count
+
+
+def test_icofoam_settling_time_by_hand(monkeypatch):
+    """compare's `settled`: the first time after which a history stays within tol of its mean
+    over t >= t_from (hand-computed: the mean over t >= 3 is 1.0; the last sample more than
+    0.5% off is at t = 1, so the history has settled from t = 2)."""
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "jobs"))
+    import icofoam_compare
+    t = [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert icofoam_compare.settled(t, [3.0, 2.0, 1.004, 1.0, 1.0], 3.0, 0.005) == 2.0
+    assert icofoam_compare.settled(t, [1.0, 1.0, 1.0, 1.0, 1.0], 3.0, 0.005) == 0.0
+    # still moving at the end: settled at the last sample
+    assert icofoam_compare.settled(t, [1.0, 1.0, 1.0, 0.9, 1.1], 3.0, 0.005) == 4.0

@@ -109,10 +109,8 @@ def test_particle_balance_exact(runs, n):
     if n > 1:   # particles really crossed between ranks
         assert runs[n]["summary"]["migration"]["sent"] > 0
         mig = runs[n]["summary"]["migration"]
-        assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n
-        assert min(mig["wait_seconds"]) >= 0.0      # the slowest rank's time minus one's own
-    else:       # one rank waits for no one: exactly zero
-        assert runs[n]["summary"]["migration"]["wait_seconds"] == [0.0]
+        assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n   # per rank (the estimate
+        # itself: tests/test_particles.py, on a stub communicator)
     # the kernel's own rate: its seconds are a part of stage II's on every rank
     s = runs[n]["summary"]
     assert 0 < s["substeps_per_second_per_core_kernel"] < float("inf")

@@ -518,3 +518,43 @@ def test_warmup_3d():
     for k in (P._advect, P._substeps, P._interpolate, P._backtrack, P._audit, P._subelement,
               P._reseed_plan, P._cell_forms):
         assert 3 in [sig[-1].count for sig in k.signatures], k
+
+
+def test_migration_wait_is_the_slowest_ranks_integration_time_minus_ones_own(monkeypatch):
+    """Migrator.run's wait estimate, on a stub communicator and clock (hand-computed): round 1
+    this rank integrates 0.3 s and sends 5 particles while the other rank integrates 0.5 s; round
+    2 it takes 0.4 s against the other's 0.1 s and nobody sends.  The wait is 0.2 s (round 1
+    only), the exchange seconds the two exchanges (0.01 s each) plus that wait, two rounds."""
+    from mpi4py import MPI
+    from pfem2mpi import migration
+
+    clock = [0.0]
+    monkeypatch.setattr(migration.time, "perf_counter", lambda: clock[0])
+    own = iter([(0.3, 5), (0.4, 0)])
+    other = iter([(0.5, 2.0), (0.1, 0.0)])
+    sent = []
+
+    class Comm:
+        def Allreduce(self, _inplace, buf, op):
+            assert op == MPI.MAX
+            t_other, s_other = next(other)
+            clock[0] += max(t_other - buf[1], 0.0)         # waits for the slower rank
+            buf[:] = np.maximum(buf, [s_other, t_other])
+
+    m = migration.Migrator.__new__(migration.Migrator)
+    m.comm, m.seconds, m.wait_seconds, m.rounds_total = Comm(), 0.0, 0.0, 0
+
+    def integrate(parts):
+        dt, n = next(own)
+        clock[0] += dt
+        sent.append(n)
+
+    def exchange(parts):
+        clock[0] += 0.01
+        return sent[-1]
+
+    m.exchange = exchange
+    assert m.run(None, integrate) == 2
+    assert m.wait_seconds == pytest.approx(0.2, abs=1e-12)
+    assert m.seconds == pytest.approx(0.22, abs=1e-12)
+    assert m.rounds_total == 2
