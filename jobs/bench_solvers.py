@@ -6,7 +6,8 @@
 Runs CASE for --steps steps once per mesh (the case generator's parameters) and per solver choice
 of one system (the other keeps its default), and prints per run: rows, the set-up seconds of the
 constant systems (assembly + factorisation or preconditioner set-up, max over ranks), the seconds
-per step of that system's stage, its iterations per solve, peak memory per rank and the wall time.
+per step of that system's stage, its iterations per solve, peak memory per rank, the resident
+memory the system's solver set-up added per rank (its factor or preconditioner) and the wall time.
 The cheapest choice per size is what fem.DIRECT_MAX_ROWS encodes (README, Performance).  A run
 that needs 100 steps pays the set-up once: compare setup + 100 x per-step.  Writes
 results/solvers/<case>_<system>.md.
@@ -20,8 +21,12 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 CHOICES = {   # name -> PETSc options of the system, without the prefix
-    "direct": {"ksp_type": "preonly"},     # fem.lu_solver: redundant LU (<= 100k rows) or MUMPS
+    "direct": {"ksp_type": "preonly"},     # fem.direct_solver: redundant Cholesky (<= 100k rows) or MUMPS
     "mumps": {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"},
+    "mumps_cholesky": {"ksp_type": "preonly", "pc_type": "cholesky",
+                       "pc_factor_mat_solver_type": "mumps"},
+    "redundant_lu": {"ksp_type": "preonly", "pc_type": "redundant", "redundant_pc_type": "lu",
+                     "redundant_pc_factor_mat_ordering_type": "nd"},   # the default until 2026-12-18
     "cg_jacobi": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
     "cg_bjacobi": {"ksp_type": "cg", "pc_type": "bjacobi", "ksp_rtol": 1e-10},   # ILU(0) per rank
     "cg_boomeramg": {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
@@ -60,8 +65,8 @@ def main():
     params = load_case(a.case)["mesh"]["params"]
     name = os.path.splitext(os.path.basename(a.case))[0]
     lines = [f"{name}, system {a.system} ({STAGE[a.system]}), {a.ranks} ranks, {a.steps} steps",
-             "", "| mesh | cells | nodes | choice | setup s | s per step | iterations | peak MB per rank | wall s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "", "| mesh | cells | nodes | choice | setup s | s per step | iterations | peak MB per rank | solver set-up MB per rank | wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     print("\n".join(lines), flush=True)
     for spec in a.meshes:
         p = dict(params, **{k: float(v) for k, v in (kv.split("=") for kv in spec.split(","))})
@@ -73,12 +78,14 @@ def main():
             out = os.path.join(a.out, name, f"{spec}_{a.system}{choice}")
             s, err = run(a.case, out, a.ranks, a.steps, [mesh_set, opt_set] + a.set)
             if s is None:
-                line = f"| {spec} | | | {choice} | failed: {err[:120]} | | | | |"
+                line = f"| {spec} | | | {choice} | failed: {err[:120]} | | | | | |"
             else:
                 per_step = s["seconds_per_stage"][STAGE[a.system]] / max(s["steps"] - s["first_step"], 1)
                 line = (f"| {spec} | {s['cells']} | {s['nodes']} | {choice} | {s['solver_setup_seconds']:.1f} | "
                         f"{per_step:.3f} | {s['solver_iterations'][a.system]:.1f} | "
-                        f"{' / '.join(f'{m:.0f}' for m in s['peak_rss_mb'])} | {s['wall_time']:.0f} |")
+                        f"{' / '.join(f'{m:.0f}' for m in s['peak_rss_mb'])} | "
+                        f"{' / '.join(f'{m:.0f}' for m in s['solver_memory_mb'][a.system])} | "
+                        f"{s['wall_time']:.0f} |")
             print(line, flush=True)
             lines.append(line)
     os.makedirs(a.out, exist_ok=True)

@@ -173,18 +173,22 @@ class Assembled:
 REDUNDANT_MAX_ROWS = 100_000
 
 
-def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
-    """A KSP that factorises A once; `-<prefix>...` options (or solver.petsc_options) override.
+def direct_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
+    """A KSP that factorises the symmetric positive definite A once, by Cholesky (the two
+    constant systems are SPD by construction: symmetric element matrices, Dirichlet rows and
+    columns eliminated together); `-<prefix>...` options (or solver.petsc_options) override.
 
     Default (unless -<prefix>pc_type or -<prefix>pc_factor_mat_solver_type is given): on one
-    rank, or for a matrix of more than `redundant_max_rows` rows, MUMPS's
-    parallel LU; on several ranks and a smaller matrix, every rank factorises the whole matrix
-    with PETSc's own LU in nested-dissection order (PCREDUNDANT): the triangular solves of
-    each step then need no communication but one gather and scatter of the vector, which on
-    2 ranks made the pressure solve 2-4 times faster than MUMPS's distributed solve (DFG 2D-2,
-    12k rows; Re 1000 cylinder, 46k rows).  Memory: each rank holds the whole factor (for
-    100k rows of a 2D P1 Laplacian, of the order of 100 MB; 3D factors fill in far more).
+    rank, or for a matrix of more than `redundant_max_rows` rows, MUMPS's parallel LDL^T; on
+    several ranks and a smaller matrix, every rank factorises the whole matrix with PETSc's own
+    Cholesky in nested-dissection order (PCREDUNDANT): the triangular solves of each step then
+    need no communication but one gather and scatter of the vector, which on 2 ranks made the
+    pressure solve 2-4 times faster than MUMPS's distributed solve (DFG 2D-2, 12k rows; Re 1000
+    cylinder, 46k rows).  Cholesky stores one triangle: half the memory of the LU factor used
+    until 2026-12-18, at the same solve cost (README, Performance).  Memory: each rank of the
+    redundant solve holds the whole factor.
     """
+    A.setOption(PETSc.Mat.Option.SPD, True)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
@@ -194,12 +198,12 @@ def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
     chosen = opts.hasName(prefix + "pc_type") or opts.hasName(prefix + "pc_factor_mat_solver_type")
     if comm.size > 1 and A.getSize()[0] <= redundant_max_rows and not chosen:
         pc.setType("redundant")
-        for key, value in (("redundant_pc_type", "lu"),
+        for key, value in (("redundant_pc_type", "cholesky"),
                            ("redundant_pc_factor_mat_ordering_type", "nd")):
             if not opts.hasName(prefix + key):
                 opts[prefix + key] = value
     else:
-        pc.setType("lu")
+        pc.setType("cholesky")
         pc.setFactorSolverType("mumps")
     ksp.setFromOptions()
     ksp.setUp()
@@ -207,7 +211,7 @@ def lu_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
 
 
 # Above these sizes (global rows) the constant system is solved iteratively, with a
-# preconditioner built once per run; below, factorised once (lu_solver).  Measured with
+# preconditioner built once per run; below, factorised once (direct_solver).  Measured with
 # jobs/bench_solvers.py (README, Performance: "Which solver"), 2 ranks, DFG 3D-1Z pressure:
 # 9.5k rows: LU 1.9 s set-up + 0.004 s a solve, CG + GAMG 1.2 s + 0.011 s (19 iterations);
 # 19.6k: LU 9.0 s + 0.015 s and +150 MB a rank, GAMG 2.5 s + 0.024 s; 47.7k: LU 47 s +
@@ -219,7 +223,7 @@ ITERATIVE = {"vel_": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
 
 
 def constant_solver(comm, A, prefix, dim):
-    """The solver of a constant system: lu_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
+    """The solver of a constant system: direct_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
     the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
     PETSc's smoothed-aggregation GAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
     always win."""
@@ -227,7 +231,7 @@ def constant_solver(comm, A, prefix, dim):
     limit = DIRECT_MAX_ROWS[prefix][dim]
     chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
     if chosen or limit is None or A.getSize()[0] <= limit:
-        return lu_solver(comm, A, prefix)
+        return direct_solver(comm, A, prefix)
     added = [prefix + k for k in ITERATIVE[prefix] if not opts.hasName(prefix + k)]
     for k in added:
         opts[k] = ITERATIVE[prefix][k[len(prefix):]]

@@ -127,3 +127,39 @@ def test_elimination_keeps_symmetry_and_lifts():
     full = t.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
     Ld = lift.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
     assert np.allclose(Ld[~fixed][:, fixed], full[~fixed][:, fixed])
+
+
+def test_direct_solver_is_cholesky_with_half_the_lu_factor():
+    """The viscous system rho M + dt K with its Dirichlet dofs eliminated is symmetric positive
+    definite; direct_solver factorises it by Cholesky (MUMPS LDL^T on one rank), which solves
+    it as the LU does and stores one triangle of the factor."""
+    from petsc4py import PETSc
+    gm = square_mesh(12)
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    d = m.dim
+
+    def vel(sl):
+        return fem.element_vector_mass(m.area[sl], d + 1, d) + 0.01 * fem.element_viscous(
+            m.area[sl], m.grad[sl], 0.5)
+    fixed = np.repeat(m.node_bnd > 0, d)
+    A, _ = fem.assemble(m, vel, d, d).eliminate(fixed, fixed, lift=False)
+    A = A.petsc(MPI.COMM_SELF)
+    assert A.isSymmetric(1e-14 * A.norm(PETSc.NormType.INFINITY))
+    b = A.createVecLeft()
+    b.setArray(np.where(fixed, 0.0, np.sin(np.arange(len(fixed)))))
+    x, nz = {}, {}
+    for kind in ("cholesky", "lu"):
+        if kind == "lu":
+            PETSc.Options()["tv_pc_type"] = "lu"
+        ksp = fem.direct_solver(MPI.COMM_SELF, A, "tv_")
+        PETSc.Options().delValue("tv_pc_type")
+        assert ksp.getPC().getType() == kind
+        x[kind] = b.duplicate()
+        ksp.solve(b, x[kind])
+        nz[kind] = ksp.getPC().getFactorMatrix().getInfo()["nz_used"]
+        ksp.destroy()
+    assert len(fixed) > 300
+    ref = np.abs(x["lu"].getArray()).max()
+    assert ref > 1e-3
+    assert np.abs(x["cholesky"].getArray() - x["lu"].getArray()).max() <= 1e-12 * ref
+    assert nz["cholesky"] < 0.6 * nz["lu"]

@@ -165,7 +165,7 @@ def test_solver_benchmark_script_writes_its_table(tmp_path):
             if l.startswith("| size=")]
     assert [c[3].strip() for c in rows] == ["direct", "cg_gamg"]
     iterations = [float(c[6]) for c in rows]
-    assert iterations[0] == 1.0 and iterations[1] > 1.0       # one LU application; CG iterates
+    assert iterations[0] == 1.0 and iterations[1] > 1.0       # one Cholesky application; CG iterates
     assert rows[0][1] == rows[1][1] and int(rows[0][1]) > 100  # the same mesh, its cell count
 
 

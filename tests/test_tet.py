@@ -241,8 +241,8 @@ def test_3d_pressure_system_above_the_threshold_is_cg_gamg_and_agrees_with_lu(bo
         ksp.solve(b, x[kind])
         assert ksp.getConvergedReason() > 0
         ksp.destroy()
-    assert set(x) == {("preonly", "lu"), ("cg", "gamg")}
+    assert set(x) == {("preonly", "cholesky"), ("cg", "gamg")}
     assert not PETSc.Options().hasName("p_ksp_type")    # the default choice is not left behind
-    lu, it = x[("preonly", "lu")].getArray(), x[("cg", "gamg")].getArray()
+    lu, it = x[("preonly", "cholesky")].getArray(), x[("cg", "gamg")].getArray()
     assert len(lu) > 200 and np.abs(lu).max() > 1.0
     assert np.abs(lu - it).max() <= 1e-8 * np.abs(lu).max()
