@@ -184,6 +184,8 @@ def mesh_cost(args, out, name):
                "s_per_step": s["seconds_per_step"],
                "us_per_step_per_node": 1e6 * s["seconds_per_step"] / s["nodes"],
                "peak_rss_mb": max(s["peak_rss_mb"]),
+               # the peak above the start-up size per owned node, the worst rank (KB)
+               "kb_per_node": max(s["memory"]["kb_per_owned_node"]) if "memory" in s else float("nan"),
                "substeps_per_s_per_core": s["substeps_per_second_per_core"]}
         for st in STAGES:
             row[st] = 1e6 * s["seconds_per_stage"][st] / steps / s["nodes"]
@@ -200,13 +202,13 @@ def mesh_cost(args, out, name):
     b = rows[0]
     print(f"\ncost against the mesh, {name}, {n} rank(s), {args.steps} steps "
           "(microseconds per step per node; stages: max over ranks)")
-    print("| nodes | max CFL | s/step | us/step/node | vs first | peak MB/rank | "
+    print("| nodes | max CFL | s/step | us/step/node | vs first | peak MB/rank | KB/node | "
           + " | ".join(STAGES) + " |")
-    print("|" + "---|" * (6 + len(STAGES)))
+    print("|" + "---|" * (7 + len(STAGES)))
     for r in rows:
         print(f"| {r['nodes']} | {r['cfl_max']:.2f} | {r['s_per_step']:.4f} | "
               f"{r['us_per_step_per_node']:.2f} | {r['us_per_step_per_node'] / b['us_per_step_per_node']:.2f} | "
-              f"{r['peak_rss_mb']:.0f} | " + " | ".join(f"{r[st]:.2f}" for st in STAGES) + " |")
+              f"{r['peak_rss_mb']:.0f} | {r['kb_per_node']:.1f} | " + " | ".join(f"{r[st]:.2f}" for st in STAGES) + " |")
     print(f"\n{out}/runs.csv")
 
 

@@ -11,7 +11,8 @@ from . import checkpoint, io, xdmf
 from .config import PATH_CFL
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
-from .parallel import GHOST_EXCHANGES, RunError, log, on_root, peak_rss_mb
+from .memory import held_mb
+from .parallel import GHOST_EXCHANGES, RunError, log, on_root, peak_rss_mb, rss_mb
 from .probes import PressureProbes
 from .solver import Solver
 
@@ -92,11 +93,17 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         ck_path, ck_attrs = checkpoint.open_checkpoint(comm, restart, out_dir, case)
     on_root(comm, io.check_writable, out_dir)
     warmup(comm)
+    if comm.rank == 0:
+        import gmsh  # noqa: F401  (rank 0 reads the mesh: the library, ~50 MB resident, is start-up)
+    rss0 = rss_mb()
     # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
     mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None)
     if mesh.dim == 3:
+        r = rss_mb()
         warmup(comm, 3)
+        rss0 += rss_mb() - r     # the 3D kernels' code is start-up, not the mesh's
     solver = Solver(mesh, case)
+    solver.counters.start_rss_mb = rss0
     try:
         summary = march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
                         ck_path if restart is not None else None,
@@ -249,6 +256,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     substeps0 = solver.counters.substeps     # a restart restores the run's total on rank 0
     # a copy of the state before each step, to checkpoint the last good one after a blow-up
     keep_good = bool(ck["every"] or ck["at_end"])
+    good = None
     GHOST_EXCHANGES.update({k: 0 for k in GHOST_EXCHANGES})   # the loop's own (summary "halo")
     loop0 = time.perf_counter()
 
@@ -269,7 +277,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     try:
         while s.step < nsteps:
             t_step = time.perf_counter()
-            good = s.snapshot() if keep_good else None
+            good = s.snapshot(good) if keep_good else None
             V0 = solver.step(s)
             if provoked("nan"):
                 s.V.a[0] = np.nan
@@ -308,6 +316,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     summary = summarise(comm, case, mesh, solver, s, rec.history, rec.dp_hist,
                         (rec.cfl_max, rec.cfl_hist), (wall0, loop_time), first_step, substeps0,
                         ck_path if restart is not None else None, stopped)
+    summary["memory"] = memory_summary(comm, mesh, solver, s, good)
     if comm.rank == 0:
         io.write_summary(out_dir, summary)
         if case["output"]["plot"] and rec.bodies:
@@ -399,6 +408,19 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
     summary["substeps_per_second_per_core_kernel"] = (
         taken / max(comm.allreduce(c.kernel_seconds, op=MPI.SUM), 1e-9))
     return summary
+
+
+def memory_summary(comm, mesh, solver, s, good):
+    """Per rank: the resident MB at start-up (before the mesh), the peak above it per owned
+    node (KB: issue 14's measure), and the MB held by each part's arrays and matrices
+    (memory.held_mb; good: the copy of the state kept before each step; the constant systems'
+    factors are solver_memory_mb)."""
+    start, peak = solver.counters.start_rss_mb, peak_rss_mb()
+    held = held_mb([("mesh", mesh), ("particles", s.parts), ("matrices", solver.ops),
+                    ("fields", s), ("solver", solver), ("last_good_copy", good)])
+    return {"start_rss_mb": comm.allgather(start),
+            "kb_per_owned_node": comm.allgather((peak - start) * 1024 / max(mesh.n_own_nodes, 1)),
+            "held_mb": {k: comm.allgather(v) for k, v in held.items()}}
 
 
 def report(summary):

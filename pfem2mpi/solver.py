@@ -77,7 +77,7 @@ node by O(1) per step at CFL 1 (Kovasznay h = 0.025 at max CFL 1.6: L2 0.53).  M
 Taylor-Green, h = 0.025, max CFL 0.55 / 1.1 / 2.2 / 4.3: 4.05e-3 / 8.39e-3 / 1.80e-2 / 3.27e-2
 -> 1.35e-3 / 2.03e-3 / 5.48e-3 / 1.38e-2; at max CFL 2 over h = 0.1 .. 0.0125 orders
 1.93 / 2.20 / 2.26 (were 1.4 / 1.3 / 1.1).  A steady flow does not see it.
-The matrices of IV and V are constant: assembled and factorised once per run (fem.lu_solver:
+The matrices of IV and V are constant: assembled and factorised once per run (fem.direct_solver, Cholesky:
 MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
 """
 import time
@@ -218,18 +218,31 @@ class State:
     outflow: int = 0
     deleted: int = 0
 
-    def snapshot(self):
-        """Copies of everything a step changes (to go back to the last good step)."""
-        return dict(V=self.V.a.copy(), p=self.p.a.copy(),
-                    V_prev=None if self.V_prev is None else self.V_prev.copy(),
-                    A_prev=None if self.A_prev is None else self.A_prev.copy(),
-                    parts={k: getattr(self.parts, k).copy() for k in P.FIELDS},
-                    scalars=(self.t, self.step, self.seeded, self.outflow, self.deleted))
+    def snapshot(self, into=None):
+        """Copies of everything a step changes (to go back to the last good step).  `into`: the
+        previous snapshot, whose buffers are reused while they are large enough, so that the
+        copy made before every step allocates nothing (fresh arrays every step cost page
+        faults on a copy of every particle field)."""
+        buf = {} if into is None else into["buf"]
+
+        def copy(name, a):
+            if a is None:
+                return None
+            b = buf.get(name)
+            if b is None or b.shape[1:] != a.shape[1:] or len(b) < len(a):
+                b = buf[name] = np.empty((len(a) + len(a) // 8 + 16,) + a.shape[1:], a.dtype)
+            b[:len(a)] = a
+            return b[:len(a)]
+        return dict(V=copy("V", self.V.a), p=copy("p", self.p.a),
+                    V_prev=copy("V_prev", self.V_prev), A_prev=copy("A_prev", self.A_prev),
+                    parts={k: copy(k, getattr(self.parts, k)) for k in P.FIELDS},
+                    scalars=(self.t, self.step, self.seeded, self.outflow, self.deleted), buf=buf)
 
     def restore(self, snap):
         self.V.a[:] = snap["V"]
         self.p.a[:] = snap["p"]
-        self.V_prev, self.A_prev = snap["V_prev"], snap["A_prev"]
+        self.V_prev = None if snap["V_prev"] is None else snap["V_prev"].copy()
+        self.A_prev = None if snap["A_prev"] is None else snap["A_prev"].copy()
         self.parts = P.Particles(len(snap["parts"]["pid"]), **snap["parts"])
         self.t, self.step, self.seeded, self.outflow, self.deleted = snap["scalars"]
 
@@ -246,6 +259,7 @@ class Counters:
     solves: int = 0          # this run's solves of each constant system, and their iterations
     iterations: dict = field(default_factory=lambda: {"vel_": 0, "p_": 0})
     setup_seconds: float = 0.0   # assembling the constant matrices and setting up their solvers
+    start_rss_mb: float = 0.0    # resident memory before the mesh (imports, compiled kernels)
 
 
 class Timer:

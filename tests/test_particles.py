@@ -558,3 +558,39 @@ def test_migration_wait_is_the_slowest_ranks_integration_time_minus_ones_own(mon
     assert m.wait_seconds == pytest.approx(0.2, abs=1e-12)
     assert m.seconds == pytest.approx(0.22, abs=1e-12)
     assert m.rounds_total == 2
+
+
+def test_state_snapshot_reuses_its_buffers_and_restores():
+    """State.snapshot(into=previous) copies into the previous snapshot's buffers (no new
+    allocation while they are large enough); restore brings back exactly the copied state."""
+    from types import SimpleNamespace
+    from pfem2mpi.solver import State
+    rng = np.random.default_rng(3)
+    n = 50
+    parts = P.Particles(n, x=rng.random((n, 2)), v=rng.random((n, 2)), pid=np.arange(n),
+                        cell=np.arange(n) % 7, nsub=np.ones(n), dts=np.full(n, 0.1),
+                        status=np.zeros(n))
+    s = State(V=SimpleNamespace(a=rng.random((9, 2))), p=SimpleNamespace(a=rng.random((9, 1))),
+              parts=parts, t=0.5, step=3)
+    first = s.snapshot()
+    s.parts.keep(np.arange(n) % 5 != 0)           # 40 left, then changed
+    s.parts.x[:] += 1.0
+    s.V.a[:] *= 2.0
+    s.step, s.t = 4, 0.6
+    second = s.snapshot(first)
+    assert all(second["buf"][k] is first["buf"][k] for k in P.FIELDS)     # the same buffers
+    assert len(second["parts"]["x"]) == 40 and second["parts"]["x"].base is first["buf"]["x"]
+    x4, v4, V4 = s.parts.x.copy(), s.parts.v.copy(), s.V.a.copy()
+    s.parts.x[:] = -1.0
+    s.V.a[:] = 0.0
+    s.step = 99
+    s.restore(second)
+    assert len(s.parts) == 40 and s.step == 4 and s.t == 0.6
+    assert np.array_equal(s.parts.x, x4) and np.array_equal(s.parts.v, v4)
+    assert np.array_equal(s.V.a, V4)
+    # a larger set than the buffers hold gets new ones
+    big = P.Particles(80, x=rng.random((80, 2)), v=rng.random((80, 2)), pid=np.arange(80),
+                      cell=np.zeros(80), nsub=np.ones(80), dts=np.ones(80), status=np.zeros(80))
+    s.parts = big
+    third = s.snapshot(second)
+    assert len(third["parts"]["pid"]) == 80 and np.array_equal(third["parts"]["pid"], np.arange(80))
