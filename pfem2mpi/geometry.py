@@ -431,6 +431,18 @@ def _planar_faces(axis, value, tol=1e-6):
     return faces
 
 
+def layer_heights(n, ratio):
+    """Cumulative heights (0, 1] of n layers across [0, 1], thinnest at both ends: the
+    thicknesses grow by `ratio` from each end to the middle (1: uniform)."""
+    half = [ratio ** min(i, n - 1 - i) for i in range(n)]
+    c = 0.0
+    out = []
+    for t in half:
+        c += t
+        out.append(c)
+    return [h / c for h in out]
+
+
 def dfg3d(params, path, max_cells=None):
     """Schafer-Turek DFG 3D benchmark (3D-1Z/2Z): channel [0,2.5]x[0,0.41]x[0,0.41] minus the
     cylinder of diameter 0.1, axis along z at (x, y) = (0.5, 0.2), through the full height.
@@ -445,16 +457,31 @@ def dfg3d(params, path, max_cells=None):
     size^-3 (all sizes scaled together): size 0.07: 18,220 tetrahedra (1 s); 0.04: 90,835
     (5 s); 0.025: 362,957 (25 s); 0.02: 701,594 (1 min); 0.015: 1,644,563 (3 min, 1 GB).
     """
-    p = _params("dfg3d", params, size=0.05, cylinder_size=None, wake_size=None, cylinder_band=0.05)
+    p = _params("dfg3d", params, size=0.05, cylinder_size=None, wake_size=None, cylinder_band=0.05,
+                layers=0, layer_ratio=1.0)
     size = p["size"]
     cylinder_size = p["cylinder_size"] or size / 2.5
     wake_size = p["wake_size"] or size / 2
     L, H = 2.5, 0.41
+    layers = p["layers"]
+    if (not isinstance(layers, (int, float)) or not float(layers).is_integer() or layers < 0
+            or not isinstance(p["layer_ratio"], (int, float)) or not p["layer_ratio"] >= 1.0):
+        raise ValueError(f"dfg3d: layers must be a whole number >= 0 and layer_ratio a number "
+                         f">= 1, got {layers!r}, {p['layer_ratio']!r}")
+    layers = int(layers)
     with _new_model("dfg3d"):
         occ = gmsh.model.occ
-        box = occ.addBox(0.0, 0.0, 0.0, L, H, H)
-        cylinder = occ.addCylinder(0.5, 0.2, 0.0, 0.0, 0.0, H, 0.05)
-        (volume,), _ = occ.cut([(3, box)], [(3, cylinder)])
+        if layers:      # the (x, y) section meshed in 2D, extruded in z layer by layer
+            outer, _ = _rectangle(0.0, 0.0, L, H)
+            circle = occ.addCircle(0.5, 0.2, 0.0, 0.05)
+            section = occ.addPlaneSurface([outer, occ.addCurveLoop([circle])])
+            out = occ.extrude([(2, section)], 0.0, 0.0, H, numElements=[1] * layers,
+                              heights=layer_heights(layers, p["layer_ratio"]), recombine=False)
+            volume = next(e for e in out if e[0] == 3)
+        else:
+            box = occ.addBox(0.0, 0.0, 0.0, L, H, H)
+            cylinder = occ.addCylinder(0.5, 0.2, 0.0, 0.0, 0.0, H, 0.05)
+            (volume,), _ = occ.cut([(3, box)], [(3, cylinder)])
         occ.synchronize()
         groups = {"inlet": _planar_faces(0, 0.0), "outlet": _planar_faces(0, L),
                   "walls": _planar_faces(1, 0.0) + _planar_faces(1, H)
@@ -462,8 +489,10 @@ def dfg3d(params, path, max_cells=None):
         named = {t for tags in groups.values() for t in tags}
         groups["cylinder"] = [t for _, t in gmsh.model.getEntities(2) if t not in named]
         band = p["cylinder_band"]
-        fields = [_distance_threshold(groups["cylinder"], cylinder_size, size, band, band + 0.15,
-                                      dim=2),
+        # (extruded: only the section at z = 0 is meshed by size, so the distance to its circle)
+        fields = [_distance_threshold([circle], cylinder_size, size, band, band + 0.15) if layers
+                  else _distance_threshold(groups["cylinder"], cylinder_size, size, band,
+                                           band + 0.15, dim=2),
                   _box(0.4, 1.3, 0.1, 0.3, wake_size, size, 0.1, zmin=0.0, zmax=H)]
         _mesh_and_write(volume[1], groups, fields, path, max_cells, dim=3)
 
