@@ -96,6 +96,9 @@ SCHEMA = {
         "every": (int, 0),                # HDF5 checkpoint every N steps (0: only at the end / on a stop)
         "keep": (int, 2),                 # keep the newest K complete checkpoints
         "at_end": (bool, True),           # one more at the end of the run
+        "last_good": (bool, True),        # keep a copy of the state before each step, so that a
+                                          # failed step checkpoints the last good one (costs one
+                                          # copy of the particles: 57-73 bytes each)
     },
     "reference": {},  # free: published values, numbers or [low, high]
 }

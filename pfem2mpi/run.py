@@ -255,7 +255,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     first_step = s.step
     substeps0 = solver.counters.substeps     # a restart restores the run's total on rank 0
     # a copy of the state before each step, to checkpoint the last good one after a blow-up
-    keep_good = bool(ck["every"] or ck["at_end"])
+    keep_good = bool(ck["every"] or ck["at_end"]) and ck["last_good"]
     good = None
     GHOST_EXCHANGES.update({k: 0 for k in GHOST_EXCHANGES})   # the loop's own (summary "halo")
     loop0 = time.perf_counter()
