@@ -75,12 +75,18 @@ def test_3d_forces_probes_and_fields_agree_across_rank_counts(runs, n):
 def test_3d_summary_reports_the_constant_solvers(runs):
     _, out = runs
     s = load(out[2])[3]
-    # the coarse mesh's pressure (about 1.5k rows) is below fem.DIRECT_MAX_ROWS: one LU
+    # the coarse mesh's pressure (about 1.5k rows) is below fem.DIRECT_MAX_ROWS: one Cholesky
     # application per solve; the viscous system is CG + Jacobi in 3D
     assert s["solver_iterations"]["p_"] == 1.0
     assert 3 <= s["solver_iterations"]["vel_"] <= 100
     assert [len(v) for v in s["solver_memory_mb"].values()] == [2, 2]
     assert s["solver_setup_seconds"] > 0
+    # memory: the particle buffers hold at least 73 bytes a particle (3D FIELDS), the ranks'
+    # peaks lie above their start-up sizes
+    m = s["memory"]
+    held = sum(m["held_mb"]["particles"]) * 2 ** 20
+    assert 73 * s["particles"] <= held <= 1.6 * 73 * s["particles"]
+    assert all(k > 0 for k in m["kb_per_owned_node"]) and len(m["start_rss_mb"]) == 2
 
 
 @pytest.mark.mpi
