@@ -151,10 +151,11 @@ def _box(xmin, xmax, ymin, ymax, size_in, size_out, thickness, zmin=0.0, zmax=0.
     return box
 
 
-def _mesh_and_write(domain, groups, fields, path, max_cells=None, dim=2):
+def _mesh_and_write(domain, groups, fields, path, max_cells=None, dim=2, per_section_cell=0):
     """Name the physical groups (groups: name -> tags of (dim - 1)-entities, the boundary; plus
     the dim-entity `domain` as "fluid"), mesh in `dim` dimensions with the minimum of `fields`
-    as the only size source, and write `path` atomically as msh 4.1 ASCII."""
+    as the only size source, and write `path` atomically as msh 4.1 ASCII.  per_section_cell:
+    an extruded mesh's tetrahedra per triangle of its section (estimate_cells)."""
     model = gmsh.model
     model.occ.synchronize()
     for name, entities in groups.items():
@@ -174,7 +175,7 @@ def _mesh_and_write(domain, groups, fields, path, max_cells=None, dim=2):
             ("General.NumThreads", 1), ("Mesh.SaveAll", 0),
             ("Mesh.MshFileVersion", 4.1), ("Mesh.Binary", 0)]:
         gmsh.option.setNumber(key, value)
-    generate_mesh(max_cells, "the generated mesh", dim=dim)
+    generate_mesh(max_cells, "the generated mesh", dim=dim, per_section_cell=per_section_cell)
 
     # gmsh picks the format from the extension, so the temporary name must
     # end in ".msh" (a bare "path.tmp" is rejected: "Unknown output file format")
@@ -197,7 +198,7 @@ def _cells(dim):
 TARGET = {2: 2000, 3: 12000}   # cells of the coarse mesh an estimate scales up
 
 
-def estimate_cells(size_factor=1.0, target=None, dim=2):
+def estimate_cells(size_factor=1.0, target=None, dim=2, per_section_cell=0):
     """Cells (triangles for dim 2, tetrahedra for dim 3) the current model's mesh would have,
     estimated without making it: the model is meshed with all sizes scaled by F = 2^16, 2^15, ...
     (Mesh.MeshSizeFactor) until a mesh has `target` cells (TARGET[dim]), and the count scales
@@ -210,12 +211,15 @@ def estimate_cells(size_factor=1.0, target=None, dim=2):
     2 or 4 times the real ones, in 1-6 s); from 8 times or more (above ~5M tetrahedra) it may
     be some 15% low (cavity3d at size 0.005: 3.0e7, where F^3 from the real 168k at size 0.03
     gives 3.6e7; not meshed).
-    A mesh whose count does not follow the factor (transfinite or extruded entities) counts as
-    it is.  Returns (estimate, whether the real mesh is in place: already meshed, or F reached
-    1)."""
+    A mesh whose count does not follow the factor (transfinite entities) counts as it is.  An
+    extruded mesh (per_section_cell tetrahedra per triangle of its section, a fixed number of
+    layers) grows as F^-2: its target is the 2D one in section triangles, and the 2D rule
+    scales it (the 3D fit from a section of a hundred triangles was 5x high).
+    Returns (estimate, whether the real mesh is in place: already meshed, or F reached 1)."""
     model = gmsh.model
     if target is None:
-        target = TARGET[dim]
+        target = TARGET[2] * per_section_cell if per_section_cell else TARGET[dim]
+    grows = 2 if per_section_cell else dim      # the count goes as F^-grows
     if _cells(dim):                     # a .geo file that meshes itself ("Mesh 2;")
         return _cells(dim), True
     F, prev = 2.0 ** 16, None
@@ -238,22 +242,22 @@ def estimate_cells(size_factor=1.0, target=None, dim=2):
     gmsh.option.setNumber("Mesh.MeshSizeFactor", size_factor)
     if done:
         return n, True
-    if prev > n / 2 ** (dim - 1):       # the count does not follow the sizes
+    if prev > n / 2 ** (grows - 1):     # the count does not follow the sizes
         return n, False
-    if dim == 3:                        # n = A + B at F, prev = A / 8 + B / 4 at 2 F
+    if grows == 3:                      # n = A + B at F, prev = A / 8 + B / 4 at 2 F
         b = 8 * prev - n
         return (n - b) * F ** 3 + b * F ** 2, False
-    return n * F ** dim, False
+    return n * F ** grows, False
 
 
-def generate_mesh(max_cells, what, size_factor=1.0, dim=None):
+def generate_mesh(max_cells, what, size_factor=1.0, dim=None, per_section_cell=0):
     """Mesh the current model in `dim` dimensions (None: the model's dimension, 2 or 3),
     refusing (TooLarge) one estimated above max_cells cells (triangles, tetrahedra); says so
     when a large one is on its way (rank 0 alone meshes)."""
     import time
     if dim is None:
         dim = 3 if gmsh.model.getDimension() == 3 else 2
-    estimate, done = estimate_cells(size_factor, dim=dim)
+    estimate, done = estimate_cells(size_factor, dim=dim, per_section_cell=per_section_cell)
     if max_cells is not None and estimate > max_cells:
         raise TooLarge(f"{what}: the mesh would have about {estimate:.3g} {CELLS[dim]}, more "
                        f"than mesh.max_cells = {max_cells}: check the sizes (or raise "
@@ -494,7 +498,8 @@ def dfg3d(params, path, max_cells=None):
                   else _distance_threshold(groups["cylinder"], cylinder_size, size, band,
                                            band + 0.15, dim=2),
                   _box(0.4, 1.3, 0.1, 0.3, wake_size, size, 0.1, zmin=0.0, zmax=H)]
-        _mesh_and_write(volume[1], groups, fields, path, max_cells, dim=3)
+        _mesh_and_write(volume[1], groups, fields, path, max_cells, dim=3,
+                        per_section_cell=3 * layers)
 
 
 def cavity3d(params, path, max_cells=None):

@@ -432,19 +432,29 @@ def test_layer_heights_by_hand():
     assert geometry.layer_heights(4, 1.0) == pytest.approx([0.25, 0.5, 0.75, 1.0], rel=1e-14)
 
 
-def test_dfg3d_extruded_in_layers(tmp_path):
-    """layers = 5: the (x, y) section meshed in 2D and extruded in z, graded toward z = 0 and
-    z = 0.41: every node on one of the six planes, the same section on each, the boundary the
+def test_dfg3d_extruded_in_layers(tmp_path, monkeypatch):
+    """layers = 3: the (x, y) section meshed in 2D and extruded in z, graded toward z = 0 and
+    z = 0.41: every node on one of the four planes, the same section on each, the boundary the
     named triangles, the volume exact to the cylinder's faceting."""
     path = tmp_path / "e.msh"
-    geometry.generate("dfg3d", {"size": 0.06, "cylinder_size": 0.02, "layers": 5,
+    estimates, real = [], geometry.estimate_cells
+
+    def spy(*args, **kwargs):
+        estimates.append(real(*args, **kwargs))
+        return estimates[-1]
+    monkeypatch.setattr(geometry, "estimate_cells", spy)
+    geometry.generate("dfg3d", {"size": 0.02, "cylinder_size": 0.008, "layers": 3,
                                 "layer_ratio": 1.5}, str(path))
     names, types, tet, xyz, faces, min_icn = read_mesh_3d(path)
+    # the estimate before meshing, from a coarser section (the 2D rule: measured +2.6% here;
+    # +4% for cases/dfg_3d1z_layers.toml, where the 3D fit had said +38%)
+    (estimate, done), = estimates
+    assert not done and estimate == pytest.approx(len(tet), rel=0.1)
     assert names[2] == {"inlet", "outlet", "walls", "cylinder"} and types[3] == {4}
     z = np.unique(np.round(xyz[:, 2], 12))
-    assert z == pytest.approx(0.41 * np.array([0.0] + geometry.layer_heights(5, 1.5)), abs=1e-12)
+    assert z == pytest.approx(0.41 * np.array([0.0, 1 / 3.5, 2.5 / 3.5, 1.0]), abs=1e-12)
     section = [np.unique(np.round(xyz[np.isclose(xyz[:, 2], v)][:, :2], 9), axis=0) for v in z]
-    assert len(section[0]) * 6 == len(xyz)
+    assert len(section[0]) * 4 == len(xyz)
     assert all(np.array_equal(s, section[0]) for s in section)
     vol = tet_volumes(tet, xyz)
     assert vol.min() > 0 and vol.sum() == pytest.approx(DFG3D_VOLUME, rel=5e-3)
@@ -458,7 +468,7 @@ def test_dfg3d_extruded_in_layers(tmp_path):
     assert np.hypot(cyl[:, 0] - 0.5, cyl[:, 1] - 0.2) == pytest.approx(np.full(len(cyl), 0.05), abs=1e-9)
     walls = xyz[faces["walls"]]
     bottom = np.isclose(walls[:, :, 2], 0.0).all(axis=1).sum()     # the section's triangles
-    assert bottom > 100 and bottom == np.isclose(xyz[unique[count == 1]][:, :, 2], 0.0).all(axis=1).sum()
+    assert bottom > 1000 and bottom == np.isclose(xyz[unique[count == 1]][:, :, 2], 0.0).all(axis=1).sum()
     assert np.isclose(walls[:, :, 2], 0.41).all(axis=1).sum() == bottom
     with pytest.raises(ValueError, match="layers must be a whole number"):
         geometry.generate("dfg3d", {"layers": 2.5}, str(tmp_path / "x.msh"))
