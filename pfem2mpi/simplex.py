@@ -59,7 +59,7 @@ def cell_geometry(points, cells):
         M = np.concatenate([np.ones(p.shape[:2] + (1,)), p], axis=2)
         bary = np.linalg.inv(M.transpose(0, 2, 1))
         vol = signed_measure(p)
-    grad = bary[:, :, 1:].copy()
+    grad = bary[:, :, 1:]      # a view: the gradients are bary's linear part (no second copy)
     h = (math.factorial(d) * vol) ** (1.0 / d) if d != 2 else np.sqrt(2.0 * vol)
     return vol, bary, grad, h
 
