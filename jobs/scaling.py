@@ -185,7 +185,7 @@ def mesh_cost(args, out, name):
                "us_per_step_per_node": 1e6 * s["seconds_per_step"] / s["nodes"],
                "peak_rss_mb": max(s["peak_rss_mb"]),
                # the peak above the start-up size per owned node, the worst rank (KB)
-               "kb_per_node": max(s["memory"]["kb_per_owned_node"]) if "memory" in s else float("nan"),
+               "kb_per_node": max(s["memory"]["kb_per_owned_node"]),
                "substeps_per_s_per_core": s["substeps_per_second_per_core"]}
         for st in STAGES:
             row[st] = 1e6 * s["seconds_per_stage"][st] / steps / s["nodes"]

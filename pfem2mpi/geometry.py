@@ -21,6 +21,7 @@ import math
 import os
 
 import gmsh
+import numpy as np
 
 # --------------------------------------------------------------------------
 # helpers
@@ -438,13 +439,9 @@ def _planar_faces(axis, value, tol=1e-6):
 def layer_heights(n, ratio):
     """Cumulative heights (0, 1] of n layers across [0, 1], thinnest at both ends: the
     thicknesses grow by `ratio` from each end to the middle (1: uniform)."""
-    half = [ratio ** min(i, n - 1 - i) for i in range(n)]
-    c = 0.0
-    out = []
-    for t in half:
-        c += t
-        out.append(c)
-    return [h / c for h in out]
+    i = np.arange(n)
+    t = float(ratio) ** np.minimum(i, n - 1 - i)
+    return (np.cumsum(t) / t.sum()).tolist()
 
 
 def dfg3d(params, path, max_cells=None):
@@ -467,11 +464,12 @@ def dfg3d(params, path, max_cells=None):
     cylinder_size = p["cylinder_size"] or size / 2.5
     wake_size = p["wake_size"] or size / 2
     L, H = 2.5, 0.41
-    layers = p["layers"]
-    if (not isinstance(layers, (int, float)) or not float(layers).is_integer() or layers < 0
-            or not isinstance(p["layer_ratio"], (int, float)) or not p["layer_ratio"] >= 1.0):
-        raise ValueError(f"dfg3d: layers must be a whole number >= 0 and layer_ratio a number "
-                         f">= 1, got {layers!r}, {p['layer_ratio']!r}")
+    layers, ratio = p["layers"], p["layer_ratio"]
+    if not (isinstance(layers, (int, float)) and float(layers).is_integer() and layers >= 0):
+        raise ValueError(f"dfg3d: parameter 'layers' must be a whole number >= 0 (0: not "
+                         f"extruded), got {layers!r}")
+    if not (isinstance(ratio, (int, float)) and ratio >= 1.0):
+        raise ValueError(f"dfg3d: parameter 'layer_ratio' must be a number >= 1, got {ratio!r}")
     layers = int(layers)
     with _new_model("dfg3d"):
         occ = gmsh.model.occ
@@ -480,7 +478,7 @@ def dfg3d(params, path, max_cells=None):
             circle = occ.addCircle(0.5, 0.2, 0.0, 0.05)
             section = occ.addPlaneSurface([outer, occ.addCurveLoop([circle])])
             out = occ.extrude([(2, section)], 0.0, 0.0, H, numElements=[1] * layers,
-                              heights=layer_heights(layers, p["layer_ratio"]), recombine=False)
+                              heights=layer_heights(layers, ratio), recombine=False)
             volume = next(e for e in out if e[0] == 3)
         else:
             box = occ.addBox(0.0, 0.0, 0.0, L, H, H)

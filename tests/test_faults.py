@@ -242,13 +242,14 @@ def test_huge_dt_blows_up_cleanly_with_last_good_checkpoint(tmp_path, n):
 
 
 @pytest.mark.mpi
-def test_without_last_good_copy_a_failed_step_leaves_no_checkpoint(tmp_path):
-    """checkpoint.last_good = false: no copy of the state is kept, so the NaN at step 3 stops
-    the run with its message and the CSVs of steps 1-2, but no checkpoint."""
+@pytest.mark.parametrize("n", [1, 2])
+def test_without_last_good_copy_a_failed_step_leaves_no_checkpoint(tmp_path, n):
+    """checkpoint.last_good = false: no copy of the state is kept, so the NaN at step 3 (on the
+    last rank) stops the run with its message and the CSVs of steps 1-2, but no checkpoint."""
     out = tmp_path / "run"
-    r = mpirun(1, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "20",
+    r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "20",
                          "--set", "checkpoint.last_good=false"],
-               env={"PFEM2MPI_TEST_HOOK": "nan:3:0"}, timeout=3 * BOUND)
+               env={"PFEM2MPI_TEST_HOOK": f"nan:3:{n - 1}"}, timeout=3 * BOUND)
     assert r.returncode == 2
     assert "stopped at step 3, t = 0.03: velocity or pressure is not finite" in r.stderr
     assert "last good step" not in r.stderr

@@ -470,5 +470,7 @@ def test_dfg3d_extruded_in_layers(tmp_path, monkeypatch):
     bottom = np.isclose(walls[:, :, 2], 0.0).all(axis=1).sum()     # the section's triangles
     assert bottom > 1000 and bottom == np.isclose(xyz[unique[count == 1]][:, :, 2], 0.0).all(axis=1).sum()
     assert np.isclose(walls[:, :, 2], 0.41).all(axis=1).sum() == bottom
-    with pytest.raises(ValueError, match="layers must be a whole number"):
+    with pytest.raises(ValueError, match=r"'layers' must be a whole number >= 0 .*got 2\.5"):
         geometry.generate("dfg3d", {"layers": 2.5}, str(tmp_path / "x.msh"))
+    with pytest.raises(ValueError, match=r"'layer_ratio' must be a number >= 1, got 0\.5"):
+        geometry.generate("dfg3d", {"layers": 3, "layer_ratio": 0.5}, str(tmp_path / "x.msh"))

@@ -81,8 +81,9 @@ def test_3d_summary_reports_the_constant_solvers(runs):
     assert 3 <= s["solver_iterations"]["vel_"] <= 100
     assert [len(v) for v in s["solver_memory_mb"].values()] == [2, 2]
     assert s["solver_setup_seconds"] > 0
-    # memory: the particle buffers hold at least 73 bytes a particle (3D FIELDS), the ranks'
-    # peaks lie above their start-up sizes
+    # memory: the particle buffers hold at least 73 bytes a particle (3D FIELDS) and at most
+    # the slack of their growth (1.25 n + 64, Particles.append) and of the particles that left
+    # since; the ranks' peaks lie above their start-up sizes
     m = s["memory"]
     held = sum(m["held_mb"]["particles"]) * 2 ** 20
     assert 73 * s["particles"] <= held <= 1.6 * 73 * s["particles"]

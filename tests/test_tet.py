@@ -219,7 +219,7 @@ def test_pressure_probes_interpolate_a_linear_field_exactly(box_gm, cavity_gm):
         PressureProbes(local_meshes(box_gm, 1)[0], [[0.1, 0.1]])
 
 
-def test_3d_pressure_system_above_the_threshold_is_cg_gamg_and_agrees_with_lu(box_gm, monkeypatch):
+def test_3d_pressure_system_above_the_threshold_is_cg_gamg_and_agrees_with_cholesky(box_gm, monkeypatch):
     """fem.constant_solver: LU up to DIRECT_MAX_ROWS rows, CG + GAMG above (measured choice);
     both solve the Dirichlet-lifted Laplacian + stabilisation system to rtol 1e-10."""
     from mpi4py import MPI
@@ -243,6 +243,6 @@ def test_3d_pressure_system_above_the_threshold_is_cg_gamg_and_agrees_with_lu(bo
         ksp.destroy()
     assert set(x) == {("preonly", "cholesky"), ("cg", "gamg")}
     assert not PETSc.Options().hasName("p_ksp_type")    # the default choice is not left behind
-    lu, it = x[("preonly", "cholesky")].getArray(), x[("cg", "gamg")].getArray()
-    assert len(lu) > 200 and np.abs(lu).max() > 1.0
-    assert np.abs(lu - it).max() <= 1e-8 * np.abs(lu).max()
+    direct, it = x[("preonly", "cholesky")].getArray(), x[("cg", "gamg")].getArray()
+    assert len(direct) > 200 and np.abs(direct).max() > 1.0
+    assert np.abs(direct - it).max() <= 1e-8 * np.abs(direct).max()
