@@ -35,6 +35,7 @@ def run(dim=2):
     nodes = np.arange(4)
     P.backtrack(nodes, np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, m.points, m.cells, m.bary,
                 m.nbr, kind, np.ones(4), np.zeros((4, 2)))
+    _cellops(m.cells, m.area, m.bary, V)
 
 
 def _run3():
@@ -68,3 +69,13 @@ def _run3():
     fit(mom, V, np.empty_like(V), 1e-3)
     P.backtrack(np.arange(4), np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, points, cells,
                 bary, nbr, kind, np.ones(4), np.zeros((4, 3)))
+    _cellops(cells, np.ones(1), bary, V)
+
+
+def _cellops(cells, vol, bary, V):
+    from . import cellops as C
+    from .particles import DIM
+    D, p = DIM[V.shape[1]], np.ones((len(V), 1))
+    C.viscous_apply(cells, vol, bary, 1.0, V, np.empty_like(V))
+    C.gradient_apply(cells, vol, bary, p, np.empty_like(V), D)
+    C.pressure_rhs_apply(cells, vol, bary, np.ones(len(cells)), 1.0, V, p, V, np.empty_like(p), D)

@@ -153,19 +153,37 @@ class Assembled:
             return Assembled(self.mesh, csr, self.rbs, self.cbs)
         return part(~fr & ~fc, diag), (part(~fr & fc) if lift else None)
 
-    def petsc(self, comm):
-        """A preallocated, assembled PETSc AIJ matrix in the global (PETSc) numbering."""
+    def petsc(self, comm, symmetric=False):
+        """A preallocated, assembled PETSc matrix in the global (PETSc) numbering: AIJ, or for a
+        symmetric operator (symmetric=True) SBAIJ, the blocks of d x d (the node's velocity
+        components; 1 x 1 for a scalar) on and above the diagonal: the viscous system of 3D,
+        135 stored entries per node in AIJ, keeps 2.6 times fewer bytes and multiplies as fast
+        (README, Performance: memory)."""
         m = self.mesh
         gcol = (m.node_gid[:, None] * self.cbs + np.arange(self.cbs)).ravel()
         nr, nc = m.n_own_nodes * self.rbs, m.n_own_nodes * self.cbs
+        size = ((nr, m.n_nodes * self.rbs), (nc, m.n_nodes * self.cbs))
         coo = self.csr.tocoo()
-        csr = sp.csr_matrix((coo.data, (coo.row, gcol[coo.col])), shape=(nr, m.n_nodes * self.cbs))
+        row, col, val = coo.row, gcol[coo.col], coo.data
         del coo
+        if symmetric:
+            bs = self.rbs
+            assert bs == self.cbs
+            upper = col // bs >= row // bs + m.node_range[0]
+            row, col, val = row[upper], col[upper], val[upper]
+        csr = sp.csr_matrix((val, (row, col)), shape=(nr, m.n_nodes * self.cbs))
+        del row, col, val
         csr.sum_duplicates()
         csr.sort_indices()
-        A = PETSc.Mat().createAIJ(size=((nr, m.n_nodes * self.rbs), (nc, m.n_nodes * self.cbs)),
-                                  csr=(csr.indptr.astype(PETSc.IntType),
-                                       csr.indices.astype(PETSc.IntType), csr.data), comm=comm)
+        if symmetric:
+            b = csr.tobsr(blocksize=(bs, bs))
+            del csr
+            b.sort_indices()
+            A = PETSc.Mat().createSBAIJ(size=size, bsize=bs, csr=(b.indptr.astype(PETSc.IntType),
+                                        b.indices.astype(PETSc.IntType), b.data.ravel()), comm=comm)
+        else:
+            A = PETSc.Mat().createAIJ(size=size, csr=(csr.indptr.astype(PETSc.IntType),
+                                      csr.indices.astype(PETSc.IntType), csr.data), comm=comm)
         A.assemble()
         return A
 
@@ -222,15 +240,23 @@ ITERATIVE = {"vel_": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
              "p_": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10}}
 
 
+def default_iterative(prefix, dim, rows):
+    """Whether constant_solver gives the system of `rows` global rows the ITERATIVE choice: above
+    DIRECT_MAX_ROWS[prefix][dim] rows and no -<prefix> solver option (or solver.petsc_options
+    entry) chosen."""
+    opts = PETSc.Options()
+    limit = DIRECT_MAX_ROWS[prefix][dim]
+    chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
+    return not chosen and limit is not None and rows > limit
+
+
 def constant_solver(comm, A, prefix, dim):
     """The solver of a constant system: direct_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
     the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
     PETSc's smoothed-aggregation GAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
     always win."""
     opts = PETSc.Options()
-    limit = DIRECT_MAX_ROWS[prefix][dim]
-    chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
-    if chosen or limit is None or A.getSize()[0] <= limit:
+    if not default_iterative(prefix, dim, A.getSize()[0]):
         return direct_solver(comm, A, prefix)
     added = [prefix + k for k in ITERATIVE[prefix] if not opts.hasName(prefix + k)]
     for k in added:

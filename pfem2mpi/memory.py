@@ -32,8 +32,10 @@ def held_bytes(obj, seen, depth=3):
         seen.add(id(obj))
         info = obj.getInfo()
         idx = np.dtype(PETSc.IntType).itemsize
-        # values and column indices of the stored entries, row pointers
-        return int(info["nz_allocated"] * (8 + idx) + obj.getLocalSize()[0] * idx)
+        # values, one column index per stored block (AIJ: per entry), block-row pointers
+        bs = obj.getBlockSize() if obj.getType().endswith("baij") else 1
+        nz = info["nz_allocated"]
+        return int(nz * 8 + (nz / bs ** 2 + obj.getLocalSize()[0] / bs) * idx)
     if depth == 0 or id(obj) in seen:
         return 0
     seen.add(id(obj))

@@ -78,7 +78,10 @@ Taylor-Green, h = 0.025, max CFL 0.55 / 1.1 / 2.2 / 4.3: 4.05e-3 / 8.39e-3 / 1.8
 -> 1.35e-3 / 2.03e-3 / 5.48e-3 / 1.38e-2; at max CFL 2 over h = 0.1 .. 0.0125 orders
 1.93 / 2.20 / 2.26 (were 1.4 / 1.3 / 1.1).  A steady flow does not see it.
 The matrices of IV and V are constant: assembled and factorised once per run (fem.direct_solver, Cholesky:
-MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).
+MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).  The
+operators that are only multiplied (K, G, and C, S, S_Pi in V's right-hand side) are applied
+cell by cell (cellops.py), not stored; the viscous system, when solved by CG (3D), is stored as
+its upper d x d blocks (SBAIJ).
 """
 import time
 from dataclasses import dataclass, field
@@ -87,7 +90,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from . import fem, particles as P
+from . import cellops, fem, particles as P
 from .boundary import require_finite, setup as setup_bc
 from .boundary_accel import BoundaryAcceleration
 from .expr import evaluate_at
@@ -122,11 +125,10 @@ class Nodal:
 
 @dataclass
 class Operators:
-    K: PETSc.Mat
-    G: PETSc.Mat
-    C: PETSc.Mat
-    S: PETSc.Mat
-    S_Pi: PETSc.Mat
+    # applied cell by cell, not stored (cellops.py)
+    K: cellops.CellOperator       # K u
+    G: cellops.CellOperator       # G p
+    rhs_p: cellops.CellOperator   # -rho C u - S p + S_Pi Pi
     A_v: PETSc.Mat        # rho M + theta_v dt K, Dirichlet rows and columns eliminated
     c_vel: float          # theta_v dt
     p_lift: PETSc.Mat
@@ -139,8 +141,7 @@ class Operators:
         """Free the solvers and matrices at the end of a run, in order, while MPI is up, rather
         than in PETSc's clean-up at Python's exit.  (It does not cure the heap corruption of
         SuperLU_DIST on both systems: see the README's Known limitations.)"""
-        for obj in (self.ksp_v, self.ksp_p, self.K, self.G, self.C, self.S, self.S_Pi, self.A_v,
-                    self.p_lift):
+        for obj in (self.ksp_v, self.ksp_p, self.A_v, self.p_lift):
             obj.destroy()
 
 
@@ -164,23 +165,20 @@ def build_operators(mesh, bc, case, dt):
         le = fem.element_laplace(area[sl], grad[sl])
         return th_p * dt * le + tau[sl, None, None] * le
 
-    K = assembled(lambda sl: fem.element_viscous(area[sl], grad[sl], mu), d, d).petsc(comm)
-    G = assembled(lambda sl: fem.element_gradient(area[sl], grad[sl]), d, 1).petsc(comm)
-    C = assembled(lambda sl: fem.element_divergence(area[sl], grad[sl]), 1, d).petsc(comm)
-    S = assembled(lambda sl: tau[sl, None, None] * fem.element_laplace(area[sl], grad[sl]), 1, 1).petsc(comm)
-    S_Pi = assembled(lambda sl: fem.element_stab_projection(area[sl], grad[sl], tau[sl]), 1, d).petsc(comm)
+    K, G, rhs_p = cellops.viscous(mesh, mu), cellops.gradient(mesh), cellops.pressure_rhs(mesh, tau, rho)
 
-    vfix = bc.vel_dof_mask(len(mesh.points), d)
-    Av, _ = assembled(vel, d, d).eliminate(vfix, vfix, lift=False)   # no M: Solver.viscous
-    pfix = bc.p_mask(len(mesh.points))
-    Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
     opts = PETSc.Options()
     for k, v in case["solver"]["petsc_options"].items():
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
             opts.setValue(k.lstrip("-"), v)
-    mem = {}                          # resident MB each solver's set-up added (factor, AMG)
-    A_v = Av.petsc(comm)
+    vfix = bc.vel_dof_mask(len(mesh.points), d)
+    Av, _ = assembled(vel, d, d).eliminate(vfix, vfix, lift=False)   # no M: Solver.viscous
+    # CG + Jacobi (3D) needs only products and the diagonal: the upper d x d blocks (SBAIJ)
+    A_v = Av.petsc(comm, symmetric=fem.default_iterative("vel_", d, mesh.n_nodes * d))
     del Av
+    pfix = bc.p_mask(len(mesh.points))
+    Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
+    mem = {}                          # resident MB each solver's set-up added (factor, AMG)
     m0 = rss_mb()
     ksp_v = fem.constant_solver(comm, A_v, "vel_", d)
     mem["vel_"] = rss_mb() - m0
@@ -191,7 +189,7 @@ def build_operators(mesh, bc, case, dt):
 
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
-    return Operators(K, G, C, S, S_Pi, A_v, th_v * dt, p_lift.petsc(comm), ksp_v, ksp_p,
+    return Operators(K, G, rhs_p, A_v, th_v * dt, p_lift.petsc(comm), ksp_v, ksp_p,
                      ml[:mesh.n_own_nodes].copy(), mem)
 
 
@@ -329,8 +327,8 @@ class Solver:
         if self.blend:
             self.blend_cfl = case["solver"]["blend_cfl"]
         self.node_alpha = np.ones(len(mesh.points))
-        self.rhs_v = self.ops.K.createVecLeft()
-        self.KV = self.ops.K.createVecLeft()
+        self.rhs_v = self.ops.A_v.createVecLeft()
+        self.KV = self.ops.A_v.createVecLeft()
         self.viscous_rule = case["solver"]["viscous"]
         self.viscous_on_path = self.viscous_rule != "mesh"
         # "centred": the explicit viscous force at t^n + ev, ev = 1/2 - theta_v, which IV's
@@ -338,8 +336,8 @@ class Solver:
         self.centred = case["solver"]["viscous_time"] == "centred"
         self.viscous_lead = 0.5 - case["solver"]["theta_viscous"]
         if self.centred:
-            self.V_change = Nodal(mesh, d)       # V^n - V^{n-1}
-            self.KdV_old = self.ops.K.createVecLeft()
+            self.V_change = np.zeros((len(mesh.points), d))   # V^n - V^{n-1}
+            self.KdV_old = self.ops.A_v.createVecLeft()
             self.A_shift = Nodal(mesh, d)
         self.centre_now = False
         # M_L^-1 G p^n, with M_L^-1 K V^n where the viscous force follows grad p^n's split
@@ -347,10 +345,10 @@ class Solver:
         self.boundary_accel = BoundaryAcceleration(mesh, self.bc, case["solver"]["boundary_acceleration"])
         self.a_interior = Nodal(mesh, d)     # what the particles integrate, all shares together
         self.A_time = np.zeros((len(mesh.points), d))   # dV_D/dt at velocity nodes, 0 elsewhere
-        self.rhs_p = self.ops.C.createVecLeft()
-        self.K_dV = self.ops.K.createVecLeft()
+        self.rhs_p = self.ops.p_lift.createVecLeft()
+        self.K_dV = self.ops.A_v.createVecLeft()
         self.y_free = self.ops.A_v.createVecRight()
-        self.fix_p = self.ops.C.createVecLeft()
+        self.fix_p = self.ops.p_lift.createVecLeft()
         self.mom = ghost_vec(self.comm, mesh.n_own_nodes, mesh.n_nodes,
                              mesh.ghost_nodes.astype(PETSc.IntType), nmom(d))
         self.ml2 = np.repeat(self.ops.ml, d)
@@ -413,12 +411,12 @@ class Solver:
         extrapolate = e and s.V_prev is not None
         Vs = (1.0 + e) * s.V.a - e * s.V_prev if extrapolate else s.V.a
         with self.timer("I_acceleration"):
-            ops.G.mult(s.p.vec, self.Pi.vec)                  # G p
-            ops.K.mult(s.V.vec, self.KV)                      # K V
+            self.Pi.own[:] = ops.G.apply(s.p.a)               # G p
+            ops.K.mult(s.V.a, into=self.KV)                   # K V
             self.centre_now = self.centred and s.V_prev is not None
             if self.centre_now:                               # K (V^n - V^{n-1})
-                self.V_change.a[:] = s.V.a - s.V_prev
-                ops.K.mult(self.V_change.vec, self.KdV_old)
+                np.subtract(s.V.a, s.V_prev, out=self.V_change)
+                ops.K.mult(self.V_change, into=self.KdV_old)
             if self.blend:          # p^n along the path with the weight alpha of each node
                 self.path_weight(Vs)
                 w = self.node_alpha[:mesh.n_own_nodes, None]
@@ -570,7 +568,7 @@ class Solver:
                 y[:] = self.dVhh.own.ravel()
                 y[self.vdof_own] = 0.0
             ops.A_v.mult(self.y_free, self.rhs_v)
-            ops.K.mult(self.dVhh.vec, self.K_dV)
+            ops.K.mult(self.dVhh.a, into=self.K_dV)
             self.rhs_v.axpy(-ops.c_vel, self.K_dV)
             if not self.viscous_on_path:          # the viscous force of V^n on the mesh
                 self.rhs_v.axpy(-dt, self.KV)
@@ -596,11 +594,7 @@ class Solver:
             if self.bc_unsteady:
                 bc.check_pressure(self.comm, mesh, pD1, t1)
             fixp.a[bc.p_nodes, 0] = pD1 - s.p.a[bc.p_nodes, 0]
-            ops.C.mult(self.Vt.vec, self.rhs_p)
-            self.rhs_p.scale(-self.rho)
-            ops.S.mult(s.p.vec, self.fix_p)
-            self.rhs_p.axpy(-1.0, self.fix_p)
-            ops.S_Pi.multAdd(self.Pi.vec, self.rhs_p, self.rhs_p)
+            ops.rhs_p.mult(self.Vt.a, s.p.a, self.Pi.a, into=self.rhs_p)   # -rho C V~ - S p + S_Pi Pi
             ops.p_lift.mult(fixp.vec, self.fix_p)
             self.rhs_p.axpy(-1.0, self.fix_p)
             pdofs = bc.p_nodes[self.pn_own]
@@ -617,7 +611,7 @@ class Solver:
         Returns V^n."""
         mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
         with self.timer("VI_IX_correction"):
-            self.ops.G.mult(self.dp.vec, self.dPi.vec)
+            self.dPi.own[:] = self.ops.G.apply(self.dp.a)
             self.dPi.own[:] /= self.ops.ml[:, None]
             V0 = s.V.a.copy()
             s.V.own[:] = self.Vt.own - self.theta * dt / rho * self.dPi.own

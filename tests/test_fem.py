@@ -163,3 +163,37 @@ def test_direct_solver_is_cholesky_with_half_the_lu_factor():
     assert ref > 1e-3
     assert np.abs(x["cholesky"].getArray() - x["lu"].getArray()).max() <= 1e-12 * ref
     assert nz["cholesky"] < 0.6 * nz["lu"]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_symmetric_block_storage_equals_aij(dim, tmp_path):
+    """Assembled.petsc(symmetric=True) (SBAIJ, d x d blocks on and above the diagonal) gives the
+    AIJ matrix's products and diagonal, with Dirichlet dofs eliminated, in fewer stored entries."""
+    if dim == 2:
+        gm = square_mesh(8)
+    else:
+        from pfem2mpi.mesh import read_gmsh
+        from test_tet import _box_mesh
+        gm = read_gmsh(_box_mesh(tmp_path / "b.msh", size=0.2))
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    d, vol, grad = m.dim, m.area, m.grad
+    fixed = np.zeros(len(m.points) * d, dtype=bool)
+    fixed[d * np.flatnonzero(m.node_bnd != 0)[::2, None] + np.arange(d)] = True
+    Av, _ = fem.assemble(m, lambda sl: 1.3 * fem.element_vector_mass(vol[sl], d + 1, d)
+                         + 0.05 * fem.element_viscous(vol[sl], grad[sl], 0.37), d, d).eliminate(
+                             fixed, fixed, lift=False)
+    A, S = Av.petsc(MPI.COMM_SELF), Av.petsc(MPI.COMM_SELF, symmetric=True)
+    assert S.getType() == "seqsbaij" and S.getBlockSize() == d
+    # (0.62 and 0.68 of the entries on these small, boundary-heavy meshes; 0.55 on the 267k
+    # tetrahedra of cases/dfg_3d1z.toml)
+    assert S.getInfo()["nz_used"] < 0.7 * A.getInfo()["nz_used"]
+    x = A.createVecRight()
+    x.setArray(np.random.default_rng(5).standard_normal(len(fixed)))
+    ya, ys = A.createVecLeft(), A.createVecLeft()
+    A.mult(x, ya)
+    S.mult(x, ys)
+    assert np.abs(ya.getArray()).max() > 1e-3
+    assert np.abs(ys.getArray() - ya.getArray()).max() <= 1e-13 * np.abs(ya.getArray()).max()
+    assert np.array_equal(S.getDiagonal().getArray(), A.getDiagonal().getArray())
+    A.destroy()
+    S.destroy()
