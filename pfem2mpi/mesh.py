@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import simplex
-from .parallel import RunError, on_root
+from .parallel import RunError, on_root, release_freed_memory
 
 # (the names say "edge" for what is a boundary facet: an edge of a triangle, a face of a tetrahedron)
 EDGE = simplex.FACES[2]          # edge k of a triangle is the one opposite vertex k
@@ -192,6 +192,11 @@ def orient(gm, where="mesh"):
     return gm
 
 
+# Facet pairs per block in check_folds: all at once, their coordinates and edge vectors took
+# about 250 MB on rank 0 for 267k tetrahedra (more than the rest of the serial read).
+FOLD_CHUNK = 65_536
+
+
 def check_folds(gm, where="mesh"):
     """Reject inverted (folded) cells: once every cell is positively oriented, the two cells
     sharing a facet must lie on opposite sides of it, i.e. cell c with its vertex k (opposite
@@ -200,21 +205,29 @@ def check_folds(gm, where="mesh"):
     overlap is a broken mesh.)"""
     d = gm.dim
     nbr, _ = neighbours(gm.cells, len(gm.points))
-    c, k = np.nonzero(nbr >= 0)
-    o = nbr[c, k]
-    face = gm.cells[c[:, None], simplex.FACES[d][k]]              # (m, d) the shared facet
-    other = gm.cells[o].sum(axis=1) - face.sum(axis=1)             # o's vertex off the facet
-    p = gm.points[gm.cells[c]].copy()
-    p[np.arange(len(c)), k] = gm.points[other]
-    bad = simplex.signed_measure(p) >= 0
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        cells = sorted({int(x) for x in np.concatenate([c[bad], o[bad]])})
+    c_all, k_all = np.nonzero(nbr >= 0)
+    bad_pairs, first = [], None
+    for lo in range(0, len(c_all), FOLD_CHUNK):
+        c, k = c_all[lo:lo + FOLD_CHUNK], k_all[lo:lo + FOLD_CHUNK]
+        o = nbr[c, k]
+        face = gm.cells[c[:, None], simplex.FACES[d][k]]              # (m, d) the shared facet
+        other = gm.cells[o].sum(axis=1) - face.sum(axis=1)             # o's vertex off the facet
+        p = gm.points[gm.cells[c]]
+        p[np.arange(len(c)), k] = gm.points[other]
+        bad = simplex.signed_measure(p) >= 0
+        if bad.any():
+            bad_pairs += [c[bad], o[bad]]
+            if first is None:
+                i = int(np.flatnonzero(bad)[0])
+                first = int(c[i]), int(o[i]), face[i]
+    if first is not None:
+        cells = sorted({int(x) for x in np.concatenate(bad_pairs)})
+        ci, oi, fi = first
         name = simplex.CELL_NAME[d]
-        raise RunError(f"{where}: {len(cells)} inverted (folded) {name}(s): cells {int(c[i])} and "
-                       f"{int(o[i])} (0-based, in file order) overlap across the "
-                       f"{simplex.FACET_NAME[d]} between nodes {face[i].tolist()} "
-                       f"near {gm.points[face[i]].mean(axis=0).round(6).tolist()}")
+        raise RunError(f"{where}: {len(cells)} inverted (folded) {name}(s): cells {ci} and "
+                       f"{oi} (0-based, in file order) overlap across the "
+                       f"{simplex.FACET_NAME[d]} between nodes {fi.tolist()} "
+                       f"near {gm.points[fi].mean(axis=0).round(6).tolist()}")
 
 
 def mesh_source(case, cache_dir=None):
@@ -502,7 +515,10 @@ def to_dmplex(comm, gm, part, dim):
     else:
         cells, pts = np.zeros((0, dim + 1), dtype=PETSc.IntType), np.zeros((0, dim))
         order, sizes = np.zeros(0, dtype=PETSc.IntType), np.zeros(comm.size, dtype=PETSc.IntType)
-    dm = PETSc.DMPlex().createFromCellList(dim, cells, pts, interpolate=True, comm=comm)
+    # built without faces and edges, which each rank adds to its own part after the
+    # distribution: interpolated on rank 0, the whole mesh's took 156 MB there for 267k
+    # tetrahedra (the ranks' peaks 539 / 360 MB)
+    dm = PETSc.DMPlex().createFromCellList(dim, cells, pts, interpolate=False, comm=comm)
     partitioner = dm.getPartitioner()
     partitioner.setType(PETSc.Partitioner.Type.SHELL)
     partitioner.setShellPartition(comm.size, sizes, order)
@@ -515,9 +531,11 @@ def to_dmplex(comm, gm, part, dim):
         sf.bcastBegin(MPI.INT if PETSc.IntType == np.int32 else MPI.INT64_T, orig, new, MPI.REPLACE)
         sf.bcastEnd(MPI.INT if PETSc.IntType == np.int32 else MPI.INT64_T, orig, new, MPI.REPLACE)
         orig = new
-    dm.setName("mesh")
     cs, ce = dm.getHeightStratum(0)
-    return dm, orig[cs:ce].astype(np.int64)
+    mesh_cell = orig[cs:ce].astype(np.int64)
+    dm = dm.interpolate() or dm     # (cells stay the points 0 .. Nc-1 of height 0)
+    dm.setName("mesh")
+    return dm, mesh_cell
 
 
 def dmplex_cells(dm, mesh_cell):
@@ -570,4 +588,6 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
         if not keep_dmplex:
             mesh.dm.destroy()
             mesh.dm = mesh.dm_cell = None
+    del gm, part, parts
+    release_freed_memory()       # the global mesh and its checks (rank 0), the parts, the DMPlex
     return mesh

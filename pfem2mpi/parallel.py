@@ -164,3 +164,17 @@ def peak_rss_mb():
     """This process's peak resident memory so far, MB (Linux reports ru_maxrss in KB)."""
     import resource
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def release_freed_memory():
+    """Hand the heap's freed pages back to the system (glibc malloc_trim; nothing elsewhere).
+    Freed memory is otherwise kept by the process, and what the set-up frees (gmsh's model of
+    the mesh on rank 0, the DMPlex, the assembly's triplets) is not reused by the run's large
+    arrays, which numpy maps separately: on DFG 3D-1Z (267k tetrahedra, 2 ranks) the resident
+    size after the mesh was 619 / 360 MB per rank, 268 / 220 MB after the trim."""
+    import ctypes
+    import ctypes.util
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

@@ -94,10 +94,16 @@ class Particles:
                 a = self._buf[k]
                 m = _compact(mask, a.reshape(a.shape[0], -1), n)
             self._set_views(m)
-        else:
+        else:       # gathered field by field into the buffers: one field's copy at a time
+            n = len(mask)
             for k in FIELDS:
-                self._buf[k] = np.ascontiguousarray(getattr(self, k)[mask])
-            self._set_views(len(mask))
+                a = self._buf[k]
+                if n <= len(a):
+                    a[:n] = a[mask]
+                else:
+                    self._buf[k] = np.ascontiguousarray(a[mask])
+                setattr(self, k, self._buf[k][:n])
+            self._set_views(n)
 
     def extend(self, other):
         self._sync()
@@ -108,10 +114,11 @@ class Particles:
             raise ValueError(f"cannot extend {self.dim}D particles with {other.dim}D ones")
         if n + m > len(self._buf["pid"]):
             cap = max(n + m, int(1.25 * (n + m)) + 64)
-            for k, (dt, w) in FIELDS.items():
+            for k, (dt, w) in FIELDS.items():     # one field at a time: the old one goes at once
                 new = np.empty(self._shape(k, cap), dtype=dt)
                 new[:n] = self._buf[k][:n]
                 self._buf[k] = new
+                setattr(self, k, new[:n])
         for k in FIELDS:
             self._buf[k][n:n + m] = getattr(other, k)
         self._set_views(n + m)
@@ -716,7 +723,9 @@ def seed(mesh, counts_needed, step, first_pattern, V):
     lam = np.empty((len(c), d + 1))
     for k in range(d + 1):  # pattern point of sub-element s, rotated so that it favours vertex s
         lam[np.arange(len(c)), (s + k) % (d + 1)] = pat[j, k]
-    xy = np.einsum("pk,pkd->pd", lam, mesh.points[mesh.cells[c]])
+    xy = lam[:, :1] * mesh.points[mesh.cells[c, 0]]      # (vertex by vertex: no (n, d + 1, d)
+    for k in range(1, d + 1):                             # gather of the cells' points)
+        xy += lam[:, k:k + 1] * mesh.points[mesh.cells[c, k]]
     pid = ((np.int64(step) * (d + 1) * mesh.n_cells + (d + 1) * mesh.cell_gid[c] + s) * len(pat)
            + j).astype(np.int64)
     p = Particles(len(c), dim=d, x=xy, pid=pid, cell=c)

@@ -12,7 +12,7 @@ from .config import PATH_CFL
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
 from .memory import held_mb
-from .parallel import GHOST_EXCHANGES, RunError, log, on_root, peak_rss_mb, rss_mb
+from .parallel import GHOST_EXCHANGES, RunError, log, on_root, peak_rss_mb, release_freed_memory, rss_mb
 from .probes import PressureProbes
 from .solver import Solver
 
@@ -133,6 +133,7 @@ def starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say):
             f"{ck_attrs['ranks']} rank(s))")
     else:
         s = solver.initial_state()
+    release_freed_memory()      # the seeding's (or the checkpoint read's) temporaries
     return s, comm.bcast(hist, root=0) or {}
 
 

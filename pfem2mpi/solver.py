@@ -95,7 +95,7 @@ from .boundary import require_finite, setup as setup_bc
 from .boundary_accel import BoundaryAcceleration
 from .expr import evaluate_at
 from .migration import Migrator
-from .parallel import RunError, ghost_vec, rss_mb, update_ghosts
+from .parallel import RunError, ghost_vec, release_freed_memory, rss_mb, update_ghosts
 from .projection import nmom, project
 from .simplex import point_str
 
@@ -187,6 +187,7 @@ def build_operators(mesh, bc, case, dt):
     ksp_p = fem.constant_solver(comm, A, "p_", d)
     mem["p_"] = rss_mb() - m0
 
+    release_freed_memory()            # the assembly's triplets and the factorisation's work
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
     return Operators(K, G, rhs_p, A_v, th_v * dt, p_lift.petsc(comm), ksp_v, ksp_p,
@@ -519,10 +520,11 @@ class Solver:
         """III: the particle increments v_p - V^n(x_p) projected to the nodes: dVhh."""
         mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
         with self.timer("III_projection"):
-            Vn_at = np.empty_like(parts.v)
-            P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, Vn_at)
+            dv = np.empty_like(parts.v)      # v_p - V^n(x_p)
+            P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
+            np.subtract(parts.v, dv, out=dv)
             fallback = dt * self.A.a
-            self.dVhh.a[:], empty = project(mesh, parts.x, parts.v - Vn_at, parts.cell, self.mom,
+            self.dVhh.a[:], empty = project(mesh, parts.x, dv, parts.cell, self.mom,
                                             fallback, linear=self.pc["projection"] == "linear")
             trapezoid = self.pressure_gradient in ("trapezoidal", "blend")
             if trapezoid:
@@ -628,7 +630,8 @@ class Solver:
             if alpha > 0.0:
                 P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
                 parts.v *= 1.0 - alpha
-                parts.v += alpha * dv
+                dv *= alpha
+                parts.v += dv
             s.p.own[:] += self.dp.own
             s.p.update()
         return V0
