@@ -140,9 +140,6 @@ class CellOperator:
         with into as arr:
             arr[:] = self.apply(*fields).ravel()
 
-    def destroy(self):
-        pass
-
 
 def viscous(mesh, mu):
     """K (fem.element_viscous): apply(u) with u (n_local, d)."""

@@ -95,13 +95,13 @@ class Particles:
                 m = _compact(mask, a.reshape(a.shape[0], -1), n)
             self._set_views(m)
         else:       # gathered field by field into the buffers: one field's copy at a time
-            n = len(mask)
+            old, n = len(self), len(mask)
             for k in FIELDS:
                 a = self._buf[k]
                 if n <= len(a):
-                    a[:n] = a[mask]
+                    a[:n] = a[:old][mask]
                 else:
-                    self._buf[k] = np.ascontiguousarray(a[mask])
+                    self._buf[k] = np.ascontiguousarray(a[:old][mask])
                 setattr(self, k, self._buf[k][:n])
             self._set_views(n)
 
@@ -112,7 +112,7 @@ class Particles:
             return
         if other.dim != self.dim:
             raise ValueError(f"cannot extend {self.dim}D particles with {other.dim}D ones")
-        if n + m > len(self._buf["pid"]):
+        if n + m > min(len(b) for b in self._buf.values()):
             cap = max(n + m, int(1.25 * (n + m)) + 64)
             for k, (dt, w) in FIELDS.items():     # one field at a time: the old one goes at once
                 new = np.empty(self._shape(k, cap), dtype=dt)

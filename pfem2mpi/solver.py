@@ -77,8 +77,9 @@ node by O(1) per step at CFL 1 (Kovasznay h = 0.025 at max CFL 1.6: L2 0.53).  M
 Taylor-Green, h = 0.025, max CFL 0.55 / 1.1 / 2.2 / 4.3: 4.05e-3 / 8.39e-3 / 1.80e-2 / 3.27e-2
 -> 1.35e-3 / 2.03e-3 / 5.48e-3 / 1.38e-2; at max CFL 2 over h = 0.1 .. 0.0125 orders
 1.93 / 2.20 / 2.26 (were 1.4 / 1.3 / 1.1).  A steady flow does not see it.
-The matrices of IV and V are constant: assembled and factorised once per run (fem.direct_solver, Cholesky:
-MUMPS, or the whole factor on every rank for small systems; dt is fixed during a run).  The
+The matrices of IV and V are constant (dt is fixed during a run): assembled once per run and
+factorised once (fem.direct_solver, Cholesky: MUMPS, or the whole factor on every rank for small
+systems) or, in 3D, solved by CG with a preconditioner built once (fem.constant_solver).  The
 operators that are only multiplied (K, G, and C, S, S_Pi in V's right-hand side) are applied
 cell by cell (cellops.py), not stored; the viscous system, when solved by CG (3D), is stored as
 its upper d x d blocks (SBAIJ).
@@ -128,7 +129,7 @@ class Operators:
     # applied cell by cell, not stored (cellops.py)
     K: cellops.CellOperator       # K u
     G: cellops.CellOperator       # G p
-    rhs_p: cellops.CellOperator   # -rho C u - S p + S_Pi Pi
+    P_rhs: cellops.CellOperator   # -rho C u - S p + S_Pi Pi (stage V)
     A_v: PETSc.Mat        # rho M + theta_v dt K, Dirichlet rows and columns eliminated
     c_vel: float          # theta_v dt
     p_lift: PETSc.Mat
@@ -146,7 +147,9 @@ class Operators:
 
 
 def build_operators(mesh, bc, case, dt):
-    """Assemble every constant matrix and factorise the two implicit systems once."""
+    """The constant operators: K, G and V's right-hand side applied cell by cell (cellops.py),
+    the two implicit systems assembled and their solvers set up once (factorised, or CG with a
+    preconditioner built once: fem.constant_solver)."""
     comm = mesh.comm
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
     th_v, th_p = case["solver"]["theta_viscous"], case["solver"]["theta_pressure"]
@@ -165,7 +168,7 @@ def build_operators(mesh, bc, case, dt):
         le = fem.element_laplace(area[sl], grad[sl])
         return th_p * dt * le + tau[sl, None, None] * le
 
-    K, G, rhs_p = cellops.viscous(mesh, mu), cellops.gradient(mesh), cellops.pressure_rhs(mesh, tau, rho)
+    K, G, P_rhs = cellops.viscous(mesh, mu), cellops.gradient(mesh), cellops.pressure_rhs(mesh, tau, rho)
 
     opts = PETSc.Options()
     for k, v in case["solver"]["petsc_options"].items():
@@ -183,14 +186,16 @@ def build_operators(mesh, bc, case, dt):
     ksp_v = fem.constant_solver(comm, A_v, "vel_", d)
     mem["vel_"] = rss_mb() - m0
     A = Ap.petsc(comm)
+    del Ap
     m0 = rss_mb()
     ksp_p = fem.constant_solver(comm, A, "p_", d)
     mem["p_"] = rss_mb() - m0
 
+    p_lift = p_lift.petsc(comm)
     release_freed_memory()            # the assembly's triplets and the factorisation's work
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
-    return Operators(K, G, rhs_p, A_v, th_v * dt, p_lift.petsc(comm), ksp_v, ksp_p,
+    return Operators(K, G, P_rhs, A_v, th_v * dt, p_lift, ksp_v, ksp_p,
                      ml[:mesh.n_own_nodes].copy(), mem)
 
 
@@ -596,7 +601,7 @@ class Solver:
             if self.bc_unsteady:
                 bc.check_pressure(self.comm, mesh, pD1, t1)
             fixp.a[bc.p_nodes, 0] = pD1 - s.p.a[bc.p_nodes, 0]
-            ops.rhs_p.mult(self.Vt.a, s.p.a, self.Pi.a, into=self.rhs_p)   # -rho C V~ - S p + S_Pi Pi
+            ops.P_rhs.mult(self.Vt.a, s.p.a, self.Pi.a, into=self.rhs_p)   # -rho C V~ - S p + S_Pi Pi
             ops.p_lift.mult(fixp.vec, self.fix_p)
             self.rhs_p.axpy(-1.0, self.fix_p)
             pdofs = bc.p_nodes[self.pn_own]

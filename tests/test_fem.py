@@ -182,6 +182,8 @@ def test_symmetric_block_storage_equals_aij(dim, tmp_path):
     Av, _ = fem.assemble(m, lambda sl: 1.3 * fem.element_vector_mass(vol[sl], d + 1, d)
                          + 0.05 * fem.element_viscous(vol[sl], grad[sl], 0.37), d, d).eliminate(
                              fixed, fixed, lift=False)
+    # (one rank: node_range[0] = 0; the per-rank offset of the upper-triangle choice is
+    # covered by test_mpi3d, whose 3D runs solve this system by CG on 1, 2 and 3 ranks)
     A, S = Av.petsc(MPI.COMM_SELF), Av.petsc(MPI.COMM_SELF, symmetric=True)
     assert S.getType() == "seqsbaij" and S.getBlockSize() == d
     # (0.62 and 0.68 of the entries on these small, boundary-heavy meshes; 0.55 on the 267k

@@ -34,3 +34,19 @@ def test_held_bytes_of_an_aij_matrix():
     parts = held_mb([("m", {"A": A}), ("again", [A])])
     assert parts["m"] * 2 ** 20 == (3 * n - 2) * (8 + idx) + n * idx and parts["again"] == 0
     A.destroy()
+
+
+def test_held_bytes_of_an_sbaij_matrix():
+    """SBAIJ (the 3D viscous system): values of the stored blocks, one column index a block."""
+    import scipy.sparse as sp
+    nb, bs = 5, 2                           # block tridiagonal: upper part nb + nb - 1 blocks
+    T = sp.triu(sp.kron(sp.diags([1.0, 4.0, 1.0], [-1, 0, 1], shape=(nb, nb)),
+                        np.ones((bs, bs)))).tocsr().tobsr(blocksize=(bs, bs))
+    A = PETSc.Mat().createSBAIJ(size=nb * bs, bsize=bs, csr=(T.indptr.astype(PETSc.IntType),
+                                T.indices.astype(PETSc.IntType), T.data.ravel()), comm=MPI.COMM_SELF)
+    A.assemble()
+    idx = np.dtype(PETSc.IntType).itemsize
+    blocks = 2 * nb - 1
+    assert A.getInfo()["nz_allocated"] == blocks * bs * bs
+    assert held_bytes(A, set()) == blocks * bs * bs * 8 + (blocks + nb) * idx
+    A.destroy()

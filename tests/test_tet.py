@@ -172,6 +172,15 @@ def test_inverted_and_degenerate_tetrahedra_are_refused():
         orient(_two_tets([0.3, 0.3, 0.0]))                 # flat
 
 
+def test_fold_check_in_blocks_counts_every_folded_cell(monkeypatch):
+    """mesh.check_folds runs in blocks of facet pairs: with one pair a block the message still
+    counts both folded cells and names the first pair."""
+    from pfem2mpi import mesh as M
+    monkeypatch.setattr(M, "FOLD_CHUNK", 1)
+    with pytest.raises(RunError, match=r"2 inverted \(folded\) tetrahedron\(s\): cells 0 and 1 "):
+        orient(_two_tets([0.3, 0.3, 0.5]))
+
+
 def test_negatively_oriented_tetrahedra_are_reordered():
     gm = _two_tets([0.3, 0.3, -1.0])
     gm.cells[0] = gm.cells[0][[1, 0, 2, 3]]
