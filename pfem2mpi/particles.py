@@ -113,15 +113,22 @@ class Particles:
         if other.dim != self.dim:
             raise ValueError(f"cannot extend {self.dim}D particles with {other.dim}D ones")
         if n + m > min(len(b) for b in self._buf.values()):
-            cap = max(n + m, int(1.25 * (n + m)) + 64)
-            for k, (dt, w) in FIELDS.items():     # one field at a time: the old one goes at once
-                new = np.empty(self._shape(k, cap), dtype=dt)
-                new[:n] = self._buf[k][:n]
-                self._buf[k] = new
-                setattr(self, k, new[:n])
+            self.reserve(n + m)
         for k in FIELDS:
             self._buf[k][n:n + m] = getattr(other, k)
         self._set_views(n + m)
+
+    def reserve(self, n):
+        """Buffers for at least n particles, with 25% room to grow beyond (regrown one field at a
+        time: the old buffer goes as soon as it is copied)."""
+        cap = max(n, int(1.25 * n) + 64)
+        m = len(self)
+        for k, (dt, w) in FIELDS.items():
+            if len(self._buf[k]) < n:
+                new = np.empty(self._shape(k, cap), dtype=dt)
+                new[:m] = self._buf[k][:m]
+                self._buf[k] = new
+                setattr(self, k, new[:m])
 
     def replace(self, mask, other):
         """Keep the particles where mask is True and append `other`."""

@@ -133,6 +133,10 @@ def starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say):
             f"{ck_attrs['ranks']} rank(s))")
     else:
         s = solver.initial_state()
+    # room for the particles to grow now, while memory is low: the first step's arrivals would
+    # otherwise regrow every buffer inside the streamline stage, at the step's peak (DFG 3D-1Z,
+    # 1M particles a rank: 53-84 MB there)
+    s.parts.reserve(len(s.parts) + 1)
     release_freed_memory()      # the seeding's (or the checkpoint read's) temporaries
     return s, comm.bcast(hist, root=0) or {}
 

@@ -594,3 +594,18 @@ def test_state_snapshot_reuses_its_buffers_and_restores():
     s.parts = big
     third = s.snapshot(second)
     assert len(third["parts"]["pid"]) == 80 and np.array_equal(third["parts"]["pid"], np.arange(80))
+
+
+def test_reserve_keeps_the_particles_and_room_to_grow():
+    """Particles.reserve(n): every buffer holds at least n, with 25% more room; the particles and
+    their views are unchanged, and extending within the room allocates nothing."""
+    from pfem2mpi.particles import FIELDS, Particles
+    p = Particles(100, dim=3, x=np.arange(300.0).reshape(100, 3), pid=np.arange(100))
+    p.reserve(101)
+    assert all(len(b) == int(1.25 * 101) + 64 for b in p._buf.values())
+    assert len(p) == 100 and p.x[99, 2] == 299.0 and p.pid[42] == 42
+    assert all(getattr(p, k).base is p._buf[k] for k in FIELDS)
+    before = {k: id(b) for k, b in p._buf.items()}
+    p.extend(Particles(50, dim=3, pid=np.arange(100, 150)))
+    assert {k: id(b) for k, b in p._buf.items()} == before
+    assert len(p) == 150 and p.pid[149] == 149 and p.x[99, 2] == 299.0
