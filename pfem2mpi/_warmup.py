@@ -76,6 +76,6 @@ def _cellops(cells, vol, bary, V):
     from . import cellops as C
     from .particles import DIM
     D, p = DIM[V.shape[1]], np.ones((len(V), 1))
-    C.viscous_apply(cells, vol, bary, 1.0, V, np.empty_like(V))
+    C.viscous_apply(cells, vol, bary, 1.0, V, np.empty_like(V), D)
     C.gradient_apply(cells, vol, bary, p, np.empty_like(V), D)
     C.pressure_rhs_apply(cells, vol, bary, np.ones(len(cells)), 1.0, V, p, V, np.empty_like(p), D)

@@ -64,11 +64,11 @@ def _viscous_tet(cells, vol, bary, mu, u, out):
             out[k, 2] += bx * sxz + by * syz + bz * szz
 
 
-def viscous_apply(cells, vol, bary, mu, u, out):
+def viscous_apply(cells, vol, bary, mu, u, out, D):
     """out (n_local, d) = K u for every local node (complete at the owned ones), K the
     symmetric-gradient viscous matrix of fem.element_viscous: with the cell's velocity gradient
     G_ab = sum_j u_ja dN_j/dx_b, (K u)_ia = mu |K| sum_b dN_i/dx_b (G_ab + G_ba)."""
-    (_viscous_tri if u.shape[1] == 2 else _viscous_tet)(cells, vol, bary, mu, u, out)
+    (_viscous_tri if len(D) == 2 else _viscous_tet)(cells, vol, bary, mu, u, out)
 
 
 # The scalar-field operators need no small array (each component is formed and scattered at
@@ -125,14 +125,14 @@ class CellOperator:
     at the owned nodes, an (n_own, bs) view of a buffer reused by the next call; every field
     (n_local, bs) must have current ghost values (a Nodal field's array after its update)."""
 
-    def __init__(self, mesh, bs, kernel, *consts, by_dim=True):
+    def __init__(self, mesh, bs, kernel, *consts):
         self.mesh, self.kernel, self.consts = mesh, kernel, consts
-        self.dim_arg = (DIM[mesh.dim],) if by_dim else ()
+        self.D = DIM[mesh.dim]
         self.out = np.zeros((len(mesh.points), bs))
 
     def apply(self, *fields):
         m = self.mesh
-        self.kernel(m.cells, m.area, m.bary, *self.consts, *fields, self.out, *self.dim_arg)
+        self.kernel(m.cells, m.area, m.bary, *self.consts, *fields, self.out, self.D)
         return self.out[:m.n_own_nodes]
 
     def mult(self, *fields, into):
@@ -143,7 +143,7 @@ class CellOperator:
 
 def viscous(mesh, mu):
     """K (fem.element_viscous): apply(u) with u (n_local, d)."""
-    return CellOperator(mesh, mesh.dim, viscous_apply, float(mu), by_dim=False)
+    return CellOperator(mesh, mesh.dim, viscous_apply, float(mu))
 
 
 def gradient(mesh):

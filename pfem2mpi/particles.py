@@ -102,8 +102,7 @@ class Particles:
                     a[:n] = a[:old][mask]
                 else:
                     self._buf[k] = np.ascontiguousarray(a[:old][mask])
-                setattr(self, k, self._buf[k][:n])
-            self._set_views(n)
+                setattr(self, k, self._buf[k][:n])     # (the old buffer goes now)
 
     def extend(self, other):
         self._sync()

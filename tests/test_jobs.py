@@ -180,3 +180,24 @@ def test_icofoam_settling_time_by_hand(monkeypatch):
     assert icofoam_compare.settled(t, [1.0, 1.0, 1.0, 1.0, 1.0], 3.0, 0.005) == 0.0
     # still moving at the end: settled at the last sample
     assert icofoam_compare.settled(t, [1.0, 1.0, 1.0, 0.9, 1.1], 3.0, 0.005) == 4.0
+
+
+@pytest.mark.mpi
+def test_stage_memory_script_prints_every_stage(tmp_path):
+    """jobs/stage_memory.py on 2 ranks, a tiny DFG 2D-1 mesh, 2 steps: a row per stage and the
+    set-up, each rank's peak above its rise (the numbers themselves are measurements)."""
+    env = dict(os.environ, PYTHONPATH=ROOT, OMPI_ALLOW_RUN_AS_ROOT="1",
+               OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_rmaps_base_oversubscribe="1")
+    r = subprocess.run(["mpirun", "-n", "2", "--oversubscribe", sys.executable,
+                        os.path.join(ROOT, "jobs", "stage_memory.py"),
+                        os.path.join(ROOT, "cases", "dfg_2d1.toml"), "--steps", "2",
+                        "--set", "mesh.params.size=0.06"], capture_output=True, text=True,
+                       timeout=600, env=env, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = {l[:24].strip(): l[24:].split() for l in r.stdout.splitlines()[1:] if l.strip()}
+    assert set(rows) == {"set-up (operators)", "acceleration", "streamlines", "projection",
+                         "viscous", "pressure", "correction", "reseed", "sort (every 20 steps)"}
+    for name, cols in rows.items():         # "rise / peak" for each of the two ranks
+        rise = [float(cols[0]), float(cols[3])]
+        peak = [float(cols[2]), float(cols[5])]
+        assert all(0.0 <= a < b for a, b in zip(rise, peak)), (name, cols)
