@@ -25,6 +25,7 @@ def run(dim=2):
              m.cells, m.bary, m.nbr, kind, m.n_own_cells)
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, m.cells, m.bary, out)
+    P.correct(V, V, 0.1, parts.x, parts.cell, m.cells, m.bary, parts.v)
     P.subelement(parts.x, parts.cell, m.bary)
     P.reseed(m, parts, 1, 3, 1, V)
     parts.keep(np.ones(len(parts), dtype=bool))      # the compaction kernel, float and int
@@ -60,6 +61,7 @@ def _run3():
              cells, bary, nbr, kind, 1)
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, cells, bary, out)
+    P.correct(V, V, 0.1, parts.x, parts.cell, cells, bary, parts.v)
     P.subelement(parts.x, parts.cell, bary)
     P.reseed(m, parts, 1, 3, 1, V)
     parts.keep(np.ones(len(parts), dtype=bool))

@@ -302,17 +302,26 @@ def _clamp(points, cells, c, lam, xp, D):
 
 
 @njit(cache=True)
-def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, D):
-    """Sub-steps per particle from its local Courant number |V| dt / h."""
+def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v, kick, coef,
+              D):
+    """Sub-steps per particle from its local Courant number |V| dt / h; with kick (nl, d)
+    non-empty also v -= coef kick(x_p) (the departure half of a trapezoidal rule: one pass over
+    the particles for both)."""
     d = len(D)
     xp = np.empty(d)
     u = np.empty(d)
+    g = np.empty(d)
     lam = np.empty(d + 1)
+    kicked = kick.shape[0] > 0
     for p in range(len(cell)):
         c = cell[p]
         for a in range(d):
             xp[a] = x[p, a]
         _lam(bary, c, xp, lam, D)
+        if kicked:
+            _interp(kick, cells, c, lam, g, D)
+            for a in range(d):
+                v[p, a] -= coef * g[a]
         _interp(V, cells, c, lam, u, D)
         s = u[0] * u[0]
         for a in range(1, d):
@@ -688,9 +697,38 @@ def _interpolate(f, x, cell, cells, bary, out, D):
             out[p, a] = fp[a]
 
 
-def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts):
-    """Sub-steps per particle from its local Courant number |V| dt / h: nsub, dts."""
-    _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, _dim(x))
+@njit(cache=True)
+def _correct(corr, V, alpha, x, cell, cells, bary, v, D):
+    """v_p += corr(x_p), then with alpha > 0 v_p = (1 - alpha) v_p + alpha V(x_p)."""
+    d = len(D)
+    xp = np.empty(d)
+    lam = np.empty(d + 1)
+    fp = np.empty(d)
+    gp = np.empty(d)
+    keep = 1.0 - alpha
+    for p in range(len(cell)):
+        c = cell[p]
+        for a in range(d):
+            xp[a] = x[p, a]
+        _lam(bary, c, xp, lam, D)
+        _interp(corr, cells, c, lam, fp, D)
+        if alpha > 0.0:
+            _interp(V, cells, c, lam, gp, D)
+            for a in range(d):
+                v[p, a] = (v[p, a] + fp[a]) * keep + alpha * gp[a]
+        else:
+            for a in range(d):
+                v[p, a] += fp[a]
+
+
+def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v=None,
+             kick=None, coef=0.0):
+    """Sub-steps per particle from its local Courant number |V| dt / h: nsub, dts.  With a nodal
+    field kick (nl, d), also v -= coef kick(x_p) in the same pass."""
+    if kick is None:
+        v, kick = np.empty((0, x.shape[1])), np.empty((0, x.shape[1]))
+    _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v,
+              np.ascontiguousarray(kick, dtype=np.float64), float(coef), _dim(x))
 
 
 def subelement(x, cell, bary):
@@ -711,6 +749,13 @@ def interpolate(f, x, cell, cells, bary, out):
 
 
 # ---------------------------------------------------------------------------- seeding
+def correct(corr, V, alpha, x, cell, cells, bary, v):
+    """The particle velocities' FLIP update with a PIC blend, in one pass: v_p += corr(x_p), then
+    v_p = (1 - alpha) v_p + alpha V(x_p) if alpha > 0 (corr, V nodal (nl, d))."""
+    _correct(np.ascontiguousarray(corr, dtype=np.float64), V, float(alpha), x, cell, cells, bary,
+             v, _dim(x))
+
+
 def n_pattern(d):
     """NPAT: pattern points (the most particles seeded) per sub-element."""
     return len(PATTERNS[d])

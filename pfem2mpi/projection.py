@@ -39,12 +39,15 @@ def _offsets(d):
 
 # the kernels take the dimension as D = particles.DIM[d] (d = len(D) a compile-time constant)
 @njit(cache=True)
-def _moments(x, f, cell, cells, bary, points, mom, D):
-    """Add each particle's weighted moments to the node of its sub-element."""
+def _moments(x, f, cell, cells, bary, points, mom, minus, D):
+    """Add each particle's weighted moments to the node of its sub-element; the value is f_p,
+    or f_p - minus(x_p) if the nodal field minus (nl, d) is not empty."""
     d = len(D)
     s2, f0, f1 = _offsets(d)
     lam = np.empty(d + 1)
     dx = np.empty(d)
+    fp = np.empty(d)
+    sub = minus.shape[0] > 0
     for p in range(len(cell)):
         c = cell[p]
         k = 0
@@ -56,6 +59,14 @@ def _moments(x, f, cell, cells, bary, points, mom, D):
         for j in range(1, d + 1):
             if lam[j] > lam[k]:
                 k = j
+        for a in range(d):
+            fp[a] = f[p, a]
+        if sub:             # (the sum in the order of particles._interp, bit for bit)
+            for a in range(d):
+                s = lam[0] * minus[cells[c, 0], a]
+                for j in range(1, d + 1):
+                    s += lam[j] * minus[cells[c, j], a]
+                fp[a] -= s
         i = cells[c, k]
         w = lam[k]
         for a in range(d):
@@ -70,9 +81,9 @@ def _moments(x, f, cell, cells, bary, points, mom, D):
                 m[q] += w * dx[a] * dx[b]
                 q += 1
         for a in range(d):
-            m[f0 + a] += w * f[p, a]
+            m[f0 + a] += w * fp[a]
             for b in range(d):
-                m[f1 + d * a + b] += w * f[p, a] * dx[b]
+                m[f1 + d * a + b] += w * fp[a] * dx[b]
 
 
 @njit(cache=True, inline="always")
@@ -143,9 +154,11 @@ def _fit(mom, fallback, out, min_det, D):
             out[i, a] = o
 
 
-def moments(x, f, cell, cells, bary, points, mom):
-    """Add each particle's weighted moments (x, f (n, d)) to the node of its sub-element."""
-    _moments(x, f, cell, cells, bary, points, mom, DIM[x.shape[1]])
+def moments(x, f, cell, cells, bary, points, mom, minus=None):
+    """Add each particle's weighted moments (x, f (n, d)) to the node of its sub-element; with a
+    nodal field minus (nl, d) the value projected is f_p - minus(x_p)."""
+    minus = np.empty((0, x.shape[1])) if minus is None else minus
+    _moments(x, f, cell, cells, bary, points, mom, minus, DIM[x.shape[1]])
 
 
 def fit(mom, fallback, out, min_det):
@@ -158,9 +171,11 @@ def fit(mom, fallback, out, min_det):
 MIN_DET = {2: 1e-3, 3: 1.5e-4}
 
 
-def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=None):
-    """Project particle `values` (n, d) to the local nodes; returns (nodal (nl, d), empty), with
-    `empty` the owned nodes that no particle reached (they hold `fallback` (nl, d)).
+def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det=None, minus=None):
+    """Project particle `values` (n, d) to the local nodes (minus a nodal field `minus` (nl, d)
+    interpolated at the particles, if given: the increments v_p - V(x_p) without a copy of the
+    particle set); returns (nodal (nl, d), empty), with `empty` the owned nodes that no particle
+    reached (they hold `fallback` (nl, d)).
     min_det: the conditioning threshold of the linear fit (default MIN_DET[d]).
 
     mom_vec: a ghosted PETSc vector of block size nmom(d) over the nodes (reused between calls).
@@ -172,7 +187,7 @@ def project(mesh, parts_x, values, cell, mom_vec, fallback, linear=True, min_det
     with mom_vec.localForm() as lf:
         mom = lf.array.reshape(-1, nm)
         mom[:] = 0.0
-        moments(parts_x, values, cell, mesh.cells, mesh.bary, mesh.points, mom)
+        moments(parts_x, values, cell, mesh.cells, mesh.bary, mesh.points, mom, minus)
     sum_ghosts(mom_vec)
     if not linear:
         min_det = np.inf

@@ -477,17 +477,18 @@ class Solver:
         sub-steps, integrating As along the same path (X-IVAS), migrating between ranks; those
         that leave through an open boundary are removed and counted."""
         mesh, parts, dt = self.mesh, s.parts, self.dt
+        kick, coef = None, 0.0
         if self.pressure_gradient in ("trapezoidal", "blend"):
-            with self.timer("I_acceleration"):   # departure half of grad p^n (zero at Dirichlet
-                dv = np.empty_like(parts.v)      # nodes, whose known acceleration A carries it)
+            # the departure half of grad p^n (zero at Dirichlet nodes, whose known acceleration
+            # A carries it), given to the particles in the sub-step count's pass
+            with self.timer("I_acceleration"):
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
-                P.interpolate(share * self.grad_free * self.split.a, parts.x, parts.cell, mesh.cells,
-                              mesh.bary, dv)
-                parts.v -= (self.w_departure * dt / self.rho) * dv
+                kick = share * self.grad_free * self.split.a
+                coef = self.w_departure * dt / self.rho
         with self.timer("II_streamlines"):
             P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
-                       parts.nsub, parts.dts)
+                       parts.nsub, parts.dts, v=parts.v, kick=kick, coef=coef)
             parts.status[:] = P.ACTIVE
             forms = P.cell_forms(np.hstack([Vs, As]), mesh.cells, mesh.bary)
 
@@ -525,12 +526,10 @@ class Solver:
         """III: the particle increments v_p - V^n(x_p) projected to the nodes: dVhh."""
         mesh, bc, parts, dt, rho = self.mesh, self.bc, s.parts, self.dt, self.rho
         with self.timer("III_projection"):
-            dv = np.empty_like(parts.v)      # v_p - V^n(x_p)
-            P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
-            np.subtract(parts.v, dv, out=dv)
-            fallback = dt * self.A.a
-            self.dVhh.a[:], empty = project(mesh, parts.x, dv, parts.cell, self.mom,
-                                            fallback, linear=self.pc["projection"] == "linear")
+            fallback = dt * self.A.a             # the increments v_p - V^n(x_p), projected
+            self.dVhh.a[:], empty = project(mesh, parts.x, parts.v, parts.cell, self.mom,
+                                            fallback, linear=self.pc["projection"] == "linear",
+                                            minus=s.V.a)
             trapezoid = self.pressure_gradient in ("trapezoidal", "blend")
             if trapezoid:
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
@@ -628,15 +627,8 @@ class Solver:
             self.corr.a[:] = s.V.a - (V0 + self.dVhh.a)
             if self.pressure_gradient in ("trapezoidal", "blend"):
                 self.corr.a[:] += self.arrival_kick   # the particles did not get the arrival half yet
-            dv = np.empty_like(parts.v)
-            P.interpolate(self.corr.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
-            parts.v += dv
-            alpha = self.pc["pic_fraction"]
-            if alpha > 0.0:
-                P.interpolate(s.V.a, parts.x, parts.cell, mesh.cells, mesh.bary, dv)
-                parts.v *= 1.0 - alpha
-                dv *= alpha
-                parts.v += dv
+            P.correct(self.corr.a, s.V.a, self.pc["pic_fraction"], parts.x, parts.cell,
+                      mesh.cells, mesh.bary, parts.v)
             s.p.own[:] += self.dp.own
             s.p.update()
         return V0

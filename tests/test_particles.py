@@ -609,3 +609,55 @@ def test_reserve_keeps_the_particles_and_room_to_grow():
     p.extend(Particles(50, dim=3, pid=np.arange(100, 150)))
     assert {k: id(b) for k, b in p._buf.items()} == before
     assert len(p) == 150 and p.pid[149] == 149 and p.x[99, 2] == 299.0
+
+
+def test_correct_is_flip_then_the_pic_blend(cavity):
+    """P.correct: v += corr(x_p), then v = (1 - alpha) v + alpha V(x_p), in one pass; by hand at
+    a cell's centroid and bit for bit the same as the three steps done apart."""
+    m = cavity
+    c = m.cells[5]
+    xc = m.points[c].mean(axis=0)
+    corr = np.zeros((len(m.points), 2))
+    corr[c] = [[0.3, 0.0], [0.0, 0.6], [0.9, -0.3]]          # mean (0.4, 0.1)
+    V = np.zeros_like(corr)
+    V[c] = [[1.0, 2.0], [1.0, 2.0], [4.0, 2.0]]              # mean (2.0, 2.0)
+    v = np.array([[1.0, -1.0]])
+    P.correct(corr, V, 0.25, xc[None], np.array([5]), m.cells, m.bary, v)
+    # (1 + 0.4, -1 + 0.1) 0.75 + 0.25 (2, 2) = (1.55, -0.175)
+    assert np.allclose(v[0], [1.55, -0.175], rtol=0, atol=1e-14)
+    v = np.array([[1.0, -1.0]])
+    P.correct(corr, V, 0.0, xc[None], np.array([5]), m.cells, m.bary, v)
+    assert np.allclose(v[0], [1.4, -0.9], rtol=0, atol=1e-14)
+    parts = P.initial_particles(m, 2, np.zeros((len(m.points), 2)))
+    rng = np.random.default_rng(2)
+    corr, V = rng.normal(size=(2, len(m.points), 2))
+    v0 = rng.normal(size=parts.x.shape)
+    apart, f = v0.copy(), np.empty_like(v0)
+    P.interpolate(corr, parts.x, parts.cell, m.cells, m.bary, f)
+    apart += f
+    P.interpolate(V, parts.x, parts.cell, m.cells, m.bary, f)
+    apart *= 0.9
+    f *= 0.1
+    apart += f
+    fused = v0.copy()
+    P.correct(corr, V, 0.1, parts.x, parts.cell, m.cells, m.bary, fused)
+    assert np.array_equal(apart, fused)
+
+
+def test_substeps_with_the_departure_kick(cavity):
+    """substeps(kick=G, coef=k) also does v -= k G(x_p): sub-step counts unchanged, and by hand
+    at a centroid."""
+    m = cavity
+    c = m.cells[7]
+    xc = m.points[c].mean(axis=0)
+    V = np.zeros((len(m.points), 2))
+    V[c] = [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]              # |V| = 2 at the centroid
+    G = np.zeros_like(V)
+    G[c] = [[0.0, 3.0], [0.0, 3.0], [6.0, 0.0]]              # mean (2, 2)
+    nsub, dts = np.zeros(1, dtype=np.int32), np.zeros(1)
+    v = np.array([[1.0, 1.0]])
+    dt = 0.6 * m.h[7]                                        # local CFL 1.2: 5 sub-steps of 0.25
+    P.substeps(xc[None], np.array([7]), V, dt, 0.25, 50, m.points, m.cells, m.bary, m.h, nsub,
+               dts, v=v, kick=G, coef=0.5)
+    assert nsub[0] == 5 and dts[0] == pytest.approx(dt / 5)
+    assert np.allclose(v[0], [0.0, 0.0], rtol=0, atol=1e-14)

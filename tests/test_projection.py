@@ -219,3 +219,25 @@ def test_fit_by_hand_3d():
     assert out[0, 0] == pytest.approx(1.0, abs=1e-12) and np.allclose(out[0, 1:], 0.0)
     # three points x = e_a / 10: centred moments are rank 2 -> mean of 1.1, 1.2, 1.3
     assert out[1, 0] == pytest.approx(1.2, abs=1e-12)
+
+
+def test_projection_of_increments_minus_a_nodal_field(mesh):
+    """project(values, minus=F) projects values_p - F(x_p) without the caller's copy: the same
+    bits as projecting the difference formed first; a linear field minus a linear field is exact."""
+    m = mesh
+    parts = P.initial_particles(m, 2, np.zeros((len(m.points), 2)))
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=parts.x.shape)
+    F = rng.normal(size=(len(m.points), 2))
+    Fp = np.empty_like(v)
+    P.interpolate(F, parts.x, parts.cell, m.cells, m.bary, Fp)
+    fb = np.zeros((len(m.points), 2))
+    a, _ = run_projection(m, parts, v - Fp, fb)
+    mom = ghost_vec(MPI.COMM_SELF, m.n_own_nodes, m.n_nodes, m.ghost_nodes.astype(np.int32), NMOM)
+    b, _ = project(m, parts.x, v, parts.cell, mom, fb, minus=F)
+    assert np.array_equal(a, b)
+    # v_p = 3 + 2 x - y, F = 1 + x (first component): the increment 2 + x - y projects exactly
+    lin = lambda x: np.stack([3.0 + 2 * x[:, 0] - x[:, 1], 0 * x[:, 0]], 1)   # noqa
+    F = np.stack([1.0 + m.points[:, 0], 0 * m.points[:, 0]], 1)
+    c, _ = project(m, parts.x, lin(parts.x), parts.cell, mom, fb, minus=F)
+    assert np.abs(c[:, 0] - (2.0 + m.points[:, 0] - m.points[:, 1])).max() < 1e-10
