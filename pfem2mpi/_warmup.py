@@ -29,6 +29,7 @@ def run(dim=2):
     P.subelement(parts.x, parts.cell, m.bary)
     P.reseed(m, parts, 1, 3, 1, V)
     parts.keep(np.ones(len(parts), dtype=bool))      # the compaction kernel, float and int
+    parts.sort()                                     # the ordering and gather kernels
     P.audit(parts.x, parts.cell, m.bary, m.n_own_cells, 1e-9)
     mom = np.zeros((4, NMOM))
     moments(parts.x, parts.v - out, parts.cell, m.cells, m.bary, m.points, mom)
@@ -65,6 +66,7 @@ def _run3():
     P.subelement(parts.x, parts.cell, bary)
     P.reseed(m, parts, 1, 3, 1, V)
     parts.keep(np.ones(len(parts), dtype=bool))
+    parts.sort()
     P.audit(parts.x, parts.cell, bary, 1, 1e-9)
     mom = np.zeros((4, nmom(3)))
     moments(parts.x, parts.v - out, parts.cell, cells, bary, points, mom)

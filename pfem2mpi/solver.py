@@ -146,6 +146,13 @@ class Operators:
             obj.destroy()
 
 
+# particles sorted by (cell, id) every SORT_EVERY steps: on DFG 2D-2 (52k triangles, 2 ranks, 200
+# developed steps) every 20 / 10 / 5 / 2 / 1 steps gave loops of 18.5-19.7 / 16.9 / 16.4-16.8 /
+# 17.4 / 17.7 s, the streamline kernel 28-29 / 32 / 32-33 / 32 / 33 M sub-steps/s (the counting
+# sort of Particles.sort: about 5 ms a step there)
+SORT_EVERY = 5
+
+
 def build_operators(mesh, bc, case, dt):
     """The constant operators: K, G and V's right-hand side applied cell by cell (cellops.py),
     the two implicit systems assembled and their solvers set up once (factorised, or CG with a
@@ -508,7 +515,7 @@ class Solver:
             gone = out | (parts.status == P.GONE)
             if gone.any():
                 parts.keep(~gone)
-            if s.step % 20 == 0:
+            if s.step % SORT_EVERY == 0:
                 parts.sort()      # memory locality for the kernels; results do not depend on it
         self.counters.seconds["II_migration"] = self.migrator.seconds
 

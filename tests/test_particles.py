@@ -661,3 +661,27 @@ def test_substeps_with_the_departure_kick(cavity):
                dts, v=v, kick=G, coef=0.5)
     assert nsub[0] == 5 and dts[0] == pytest.approx(dt / 5)
     assert np.allclose(v[0], [0.0, 0.0], rtol=0, atol=1e-14)
+
+
+def test_sort_is_by_cell_then_id():
+    """Particles.sort: the order of np.lexsort((pid, cell)) (a counting sort over the cells, each
+    cell's particles by id), every field moved with its particle."""
+    rng = np.random.default_rng(4)
+    n, nc = 5000, 300
+    cell = rng.integers(0, nc, n).astype(np.int32)
+    pid = rng.permutation(3 * n)[:n]
+    parts = P.Particles(n, x=rng.normal(size=(n, 2)), v=rng.normal(size=(n, 2)), pid=pid,
+                        cell=cell, dts=rng.normal(size=n), nsub=rng.integers(0, 9, n),
+                        status=rng.integers(0, 5, n))
+    order = np.lexsort((pid, cell))
+    want = {k: getattr(parts, k)[order].copy() for k in P.FIELDS}
+    parts.sort()
+    for k in P.FIELDS:
+        assert np.array_equal(getattr(parts, k), want[k]), k
+    # by hand: cells (1, 0, 1, 0), ids (7, 9, 3, 2) -> (0: 2, 9), (1: 3, 7)
+    few = P.Particles(4, pid=[7, 9, 3, 2], cell=[1, 0, 1, 0])
+    few.sort()
+    assert few.pid.tolist() == [2, 9, 3, 7] and few.cell.tolist() == [0, 0, 1, 1]
+    few.cell[0] = -1
+    with pytest.raises(ValueError):
+        few.sort()
