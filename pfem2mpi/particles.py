@@ -14,6 +14,8 @@ Particle ids are global and rank-count independent: the particle seeded at step 
 sub-element s of mesh cell c at pattern point j has id ((n (d + 1) Nc) + (d + 1) c + s) NPAT + j,
 NPAT the number of pattern points per sub-element (3 in 2D, 4 in 3D).
 """
+from typing import NamedTuple, Optional
+
 import numpy as np
 from numba import njit
 
@@ -831,20 +833,34 @@ def seed(mesh, counts_needed, step, first_pattern, V):
 
 
 @njit(cache=True)
-def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, D):
-    """Counts per owned sub-element (n_own_cells, d + 1) and the particles to keep: in every
-    sub-element with more than pmax, all but the pmax of smallest id."""
+def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, tol, D):
+    """Counts per owned sub-element (n_own_cells, d + 1), the particles to keep (in every
+    sub-element with more than pmax, all but the pmax of smallest id) and the audit of the set:
+    the index of the first particle not inside an owned cell (barycentric coordinates >= -tol),
+    or -1; such a particle is kept and not counted."""
     d = len(D)
     xp = np.empty(d)
     lam = np.empty(d + 1)
     n = len(cell)
     key = np.empty(n, dtype=np.int64)
     count = np.zeros(n_own_cells * (d + 1), dtype=np.int64)
+    bad = -1
     for p in range(n):
+        c = cell[p]
+        if c < 0 or c >= n_own_cells:
+            key[p] = -1
+            if bad < 0:
+                bad = p
+            continue
         for a in range(d):
             xp[a] = x[p, a]
-        _lam(bary, cell[p], xp, lam, D)
-        key[p] = cell[p] * (d + 1) + _argmax(lam, D)
+        _lam(bary, c, xp, lam, D)
+        lo = lam[0]
+        for k in range(1, d + 1):
+            lo = min(lo, lam[k])
+        if lo < -tol and bad < 0:
+            bad = p
+        key[p] = c * (d + 1) + _argmax(lam, D)
         count[key[p]] += 1
     keep = np.ones(n, dtype=np.bool_)
     # the particles of each over-full sub-element, gathered by key (CSR), then the largest ids out
@@ -855,7 +871,7 @@ def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, D):
             slot[k] = n_over
             n_over += 1
     if n_over == 0:
-        return count.reshape(n_own_cells, d + 1), keep
+        return count.reshape(n_own_cells, d + 1), keep, bad
     start = np.zeros(n_over + 1, dtype=np.int64)
     for k in range(len(count)):
         if slot[k] >= 0:
@@ -865,6 +881,8 @@ def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, D):
     fill = start[:-1].copy()
     members = np.empty(start[-1], dtype=np.int64)
     for p in range(n):
+        if key[p] < 0:
+            continue
         j = slot[key[p]]
         if j >= 0:
             members[fill[j]] = p
@@ -881,25 +899,41 @@ def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, D):
                     best = p
             keep[best] = False
         count[k] = pmax
-    return count.reshape(n_own_cells, d + 1), keep
+    return count.reshape(n_own_cells, d + 1), keep, bad
 
 
-def reseed(mesh, parts, pmin, pmax, step, V):
+class Reseeded(NamedTuple):
+    """What reseed did and found: particles added and deleted; the first particle that was not
+    inside an owned cell, as (id, position, local cell), or None; the count per owned
+    sub-element after reseeding (n_own_cells, d + 1), the new particles counted where they lie."""
+    added: int
+    deleted: int
+    stray: Optional[tuple]
+    counts: np.ndarray
+
+
+def reseed(mesh, parts, pmin, pmax, step, V, tol=1e-9):
     """Keep between pmin and pmax (pmin <= NPAT) particles in every owned sub-element.
 
     Empty-ish sub-elements get new particles (velocity from the nodal field V); over-full ones
-    lose the particles with the largest ids.  Returns (number added, number deleted).
+    lose the particles with the largest ids.  The same pass audits the set (a particle outside
+    its owned cell by more than tol in barycentric coordinates is reported, not moved): the
+    per-step health check reads the result instead of a pass of its own.  Returns Reseeded.
     """
     d = mesh.points.shape[1]
-    count, mask = _reseed_plan(parts.x, parts.cell, parts.pid, mesh.bary, mesh.n_own_cells, pmax,
-                               _dim(parts.x))
+    count, mask, bad = _reseed_plan(parts.x, parts.cell, parts.pid, mesh.bary, mesh.n_own_cells,
+                                    pmax, tol, _dim(parts.x))
+    stray = (None if bad < 0 else
+             (int(parts.pid[bad]), parts.x[bad].copy(), int(parts.cell[bad])))
     deleted = len(mask) - int(np.count_nonzero(mask))
     need = np.maximum(pmin - count, 0)
     new = (seed(mesh, need, step, np.minimum(count, n_pattern(d) - need), V) if need.any()
            else Particles(dim=d))
+    if len(new):            # the new particles counted where they actually lie
+        np.add.at(count, (new.cell, subelement(new.x, new.cell, mesh.bary)), 1)
     if deleted or len(new):
         parts.replace(mask, new)        # one copy of the particle arrays
-    return len(new), deleted
+    return Reseeded(len(new), deleted, stray, count)
 
 
 def initial_particles(mesh, per_sub, V):

@@ -151,6 +151,8 @@ class Operators:
 # 17.4 / 17.7 s, the streamline kernel 28-29 / 32 / 32-33 / 32 / 33 M sub-steps/s (the counting
 # sort of Particles.sort: about 5 ms a step there)
 SORT_EVERY = 5
+# a particle further outside its cell than this (in barycentric coordinates) fails the health check
+AUDIT_TOL = 1e-9
 
 
 def build_operators(mesh, bc, case, dt):
@@ -322,6 +324,7 @@ class Solver:
         self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
         np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
         self.counters = Counters(setup_seconds=setup_seconds)
+        self.reseeded = None       # (step, particles.Reseeded) of the last reseeding
         self.timer = Timer(self.counters)
         # work fields
         self.A = Nodal(mesh, d)
@@ -408,12 +411,13 @@ class Solver:
         self.pressure(s, t1)
         V0 = self.correction(s, VD1)
         with self.timer("reseed"):
-            added, deleted = P.reseed(self.mesh, s.parts, self.pc["min_per_subelement"],
-                                      self.pc["max_per_subelement"], s.step + 1, s.V.a)
-            s.seeded += self.comm.allreduce(added, op=MPI.SUM)
-            s.deleted += self.comm.allreduce(deleted, op=MPI.SUM)
+            r = P.reseed(self.mesh, s.parts, self.pc["min_per_subelement"],
+                         self.pc["max_per_subelement"], s.step + 1, s.V.a, tol=AUDIT_TOL)
+            s.seeded += self.comm.allreduce(r.added, op=MPI.SUM)
+            s.deleted += self.comm.allreduce(r.deleted, op=MPI.SUM)
         s.t = t1
         s.step += 1
+        self.reseeded = (s.step, r)      # the particle audit of this step, for health()
         return V0
 
     def acceleration(self, s, VD0, VD1):
@@ -671,13 +675,18 @@ class Solver:
                    f"{int(m.cell_gid[j])} at {point_str(m.points[m.cells[j]].mean(axis=0))}")
         else:
             pt = s.parts
-            first, counts = P.audit(pt.x, pt.cell, m.bary, m.n_own_cells, 1e-9)
+            step, r = self.reseeded if self.reseeded is not None else (None, None)
+            if step == s.step:       # the reseeding's pass audited the set
+                stray, counts = r.stray, r.counts
+            else:
+                first, counts = P.audit(pt.x, pt.cell, m.bary, m.n_own_cells, AUDIT_TOL)
+                stray = None if first < 0 else (int(pt.pid[first]), pt.x[first], int(pt.cell[first]))
             pmin = self.pc["min_per_subelement"]
-            if first >= 0:
-                where = (f"outside its cell {int(m.cell_gid[pt.cell[first]])}"
-                         if 0 <= pt.cell[first] < m.n_own_cells else "in a cell this rank does not own")
-                msg = (f"particle {int(pt.pid[first])} at {point_str(pt.x[first], '.6g')} is {where} "
-                       f"(rank {comm.rank})")
+            if stray is not None:
+                pid, x, cell = stray
+                where = (f"outside its cell {int(m.cell_gid[cell])}"
+                         if 0 <= cell < m.n_own_cells else "in a cell this rank does not own")
+                msg = f"particle {pid} at {point_str(x, '.6g')} is {where} (rank {comm.rank})"
             elif len(counts) and counts.min() < pmin:
                 j, k = np.unravel_index(int(np.argmin(counts)), counts.shape)
                 msg = (f"sub-element {k} of mesh cell {int(m.cell_gid[j])} near "

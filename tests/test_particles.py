@@ -106,10 +106,11 @@ def test_reseed_bounds_counts_and_keeps_ids_unique(cavity):
     # empty one sub-element and overfill another by moving particles
     sub = P.subelement(parts.x, parts.cell, m.bary)
     parts.keep(~((parts.cell == 0) & (sub == 0)))
-    added, deleted = P.reseed(m, parts, 1, 2, step=5, V=V)
+    added, deleted, stray, counts = P.reseed(m, parts, 1, 2, step=5, V=V)
     sub = P.subelement(parts.x, parts.cell, m.bary)
     count = np.bincount(parts.cell * 3 + sub, minlength=3 * m.n_own_cells)
     assert count.min() >= 1 and count.max() <= 2
+    assert stray is None and np.array_equal(counts.ravel(), count)   # the audit of the new set
     assert added == 1
     assert deleted == m.n_own_cells * 3 - 1    # every other sub-element had 3 > 2
     assert len(np.unique(parts.pid)) == len(parts)
@@ -280,10 +281,11 @@ def test_reseed_3d(cube):
     parts = P.initial_particles(m, 3, V)
     sub = P.subelement(parts.x, parts.cell, m.bary)
     parts.keep(~((parts.cell == 4) & (sub == 3)))      # empty one sub-element
-    added, deleted = P.reseed(m, parts, 1, 2, step=2, V=V)
-    assert added == 1 and deleted == 4 * nc - 1
+    r = P.reseed(m, parts, 1, 2, step=2, V=V)
+    assert r.added == 1 and r.deleted == 4 * nc - 1
     _, counts = P.audit(parts.x, parts.cell, m.bary, nc, 1e-12)
     assert counts.min() == 1 and counts.max() == 2 and counts[4, 3] == 1
+    assert r.stray is None and np.array_equal(r.counts, counts)
     assert len(np.unique(parts.pid)) == len(parts)
     assert parts.pid.max() == ((2 * 4 * nc + 4 * 4 + 3) * 4 + 0)        # the new particle, j = 0
 
@@ -685,3 +687,22 @@ def test_sort_is_by_cell_then_id():
     few.cell[0] = -1
     with pytest.raises(ValueError):
         few.sort()
+
+
+def test_reseed_reports_the_first_stray_particle(cavity):
+    """reseed's pass is the step's audit: a particle outside its cell (or in a cell the rank does
+    not own) is reported as (id, position, cell), kept, and not counted."""
+    m = cavity
+    nc = m.n_own_cells
+    parts = P.initial_particles(m, 2, np.zeros((len(m.points), 2)))
+    far = (parts.cell[10] + nc // 2) % nc
+    parts.cell[10] = far                                 # a far cell: outside it
+    parts.cell[20] = nc                                  # not an owned cell
+    pid10, x10 = int(parts.pid[10]), parts.x[10].copy()
+    n = len(parts)
+    r = P.reseed(m, parts, 1, 3, step=1, V=np.zeros((len(m.points), 2)))
+    assert r.stray[0] == pid10 and np.array_equal(r.stray[1], x10) and r.stray[2] == far
+    assert r.deleted == 0 and len(parts) == n + r.added
+    # particle 10 counted in its (wrong) cell's sub-element, particle 20 not at all (the two
+    # sub-elements they left still hold one each: nothing seeded)
+    assert r.added == 0 and r.counts.sum() == 6 * nc - 1
