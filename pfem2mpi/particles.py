@@ -91,10 +91,11 @@ class Particles:
         mask = np.asarray(mask)
         if mask.dtype == np.bool_:
             n = len(self)
-            m = n
+            runs = _kept_runs(mask, n)
+            m = int(runs[:, 1].sum())
             for k in FIELDS:
                 a = self._buf[k]
-                m = _compact(mask, a.reshape(a.shape[0], -1), n)
+                _move_runs(a.reshape(-1), int(np.prod(a.shape[1:])), runs)
             self._set_views(m)
         else:       # gathered field by field: one field's scratch copy at a time
             old, n = len(self), len(mask)
@@ -187,16 +188,37 @@ def _cell_id_order(cell, pid, nc):
 
 
 @njit(cache=True)
-def _compact(mask, a, n):
-    """Move the rows i < n of a (2D) with mask[i] to the front, in order; returns their count."""
-    m = 0
-    for i in range(n):
+def _kept_runs(mask, n):
+    """The runs of consecutive True in mask[:n] that must move: (start, length) rows, the first
+    run dropped if it starts at 0 (it stays where it is; its length is kept in row 0 with start
+    -1 so that the lengths still add up to the kept count)."""
+    runs = np.empty((n // 2 + 2, 2), dtype=np.int64)
+    r = 0
+    i = 0
+    while i < n:
         if mask[i]:
-            if m != i:
-                for j in range(a.shape[1]):
-                    a[m, j] = a[i, j]
-            m += 1
-    return m
+            j = i
+            while j < n and mask[j]:
+                j += 1
+            runs[r, 0] = i if i > 0 else -1
+            runs[r, 1] = j - i
+            r += 1
+            i = j
+        else:
+            i += 1
+    return runs[:r]
+
+
+@njit(cache=True)
+def _move_runs(flat, w, runs):
+    """Move the kept runs of rows (width w, flat storage) to the front, in order."""
+    m = 0
+    for r in range(runs.shape[0]):
+        s, ln = runs[r, 0], runs[r, 1]
+        if s >= 0 and s != m:
+            src, dst = s * w, m * w
+            flat[dst:dst + ln * w] = flat[src:src + ln * w]
+        m += ln
 
 
 # ----------------------------------------------------------------------------- numba kernels

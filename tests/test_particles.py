@@ -706,3 +706,20 @@ def test_reseed_reports_the_first_stray_particle(cavity):
     # particle 10 counted in its (wrong) cell's sub-element, particle 20 not at all (the two
     # sub-elements they left still hold one each: nothing seeded)
     assert r.added == 0 and r.counts.sum() == 6 * nc - 1
+
+
+@pytest.mark.parametrize("frac", [0.0, 0.01, 0.5, 1.0])
+def test_keep_mask_moves_runs_in_order(frac):
+    """Particles.keep(mask) moves the kept runs to the front: every field as the boolean index
+    would give it, for none / few / half / all removed, and for 0, 1 and 2 particles."""
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 1000):
+        parts = P.Particles(n, x=rng.normal(size=(n, 3)), v=rng.normal(size=(n, 3)),
+                            pid=np.arange(n), cell=rng.integers(0, 9, n), dts=rng.normal(size=n),
+                            nsub=rng.integers(0, 9, n), status=rng.integers(0, 5, n))
+        mask = rng.random(n) >= frac
+        want = {k: getattr(parts, k)[mask].copy() for k in P.FIELDS}
+        parts.keep(mask)
+        assert len(parts) == int(mask.sum())
+        for k in P.FIELDS:
+            assert np.array_equal(getattr(parts, k), want[k]), (n, k)
