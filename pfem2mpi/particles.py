@@ -113,6 +113,7 @@ class Particles:
                 else:
                     self._buf[k] = out.reshape(self._shape(k, n))
                 setattr(self, k, self._buf[k][:n])     # (the old buffer goes now)
+                del out, src, a     # before the next field's scratch: one field's at a time
 
     def extend(self, other):
         self._sync()
@@ -192,7 +193,11 @@ def _kept_runs(mask, n):
     """The runs of consecutive True in mask[:n] that must move: (start, length) rows, the first
     run dropped if it starts at 0 (it stays where it is; its length is kept in row 0 with start
     -1 so that the lengths still add up to the kept count)."""
-    runs = np.empty((n // 2 + 2, 2), dtype=np.int64)
+    count = 0
+    for i in range(n):
+        if mask[i] and (i == 0 or not mask[i - 1]):
+            count += 1
+    runs = np.empty((count, 2), dtype=np.int64)
     r = 0
     i = 0
     while i < n:
@@ -206,18 +211,29 @@ def _kept_runs(mask, n):
             i = j
         else:
             i += 1
-    return runs[:r]
+    return runs
 
 
 @njit(cache=True)
 def _move_runs(flat, w, runs):
-    """Move the kept runs of rows (width w, flat storage) to the front, in order."""
+    """Move the kept runs of rows (width w, flat storage) to the front, in order, in place (no
+    scratch copy: numba copies an overlapping slice before assigning it, which for a long run
+    was a transient the size of the field)."""
     m = 0
     for r in range(runs.shape[0]):
         s, ln = runs[r, 0], runs[r, 1]
         if s >= 0 and s != m:
-            src, dst = s * w, m * w
-            flat[dst:dst + ln * w] = flat[src:src + ln * w]
+            src, dst, ln_w = s * w, m * w, ln * w
+            gap = src - dst
+            if gap >= 64:   # slices that do not overlap (an overlapping one is copied first)
+                q = 0
+                while q < ln_w:
+                    e = min(q + gap, ln_w)
+                    flat[dst + q:dst + e] = flat[src + q:src + e]
+                    q = e
+            else:
+                for q in range(ln_w):
+                    flat[dst + q] = flat[src + q]
         m += ln
 
 
