@@ -50,7 +50,7 @@ def measured(rec, name, fn):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case")
-    ap.add_argument("--steps", type=int, default=21, help="21: includes a particle sort")
+    ap.add_argument("--steps", type=int, default=21, help="21: includes particle sorts (every solver.SORT_EVERY steps)")
     ap.add_argument("--set", action="append", default=[])
     a = ap.parse_args()
     comm = MPI.COMM_WORLD
@@ -66,7 +66,7 @@ def main():
     for name in STAGES:
         setattr(solver, name, measured(rec, name, getattr(solver, name)))
     P.reseed = measured(rec, "reseed", P.reseed)
-    P.Particles.sort = measured(rec, "sort (every 20 steps)", P.Particles.sort)
+    P.Particles.sort = measured(rec, "sort", P.Particles.sort)
     for _ in range(a.steps):
         solver.step(s)
     solver.ops.destroy()

@@ -91,6 +91,8 @@ class Particles:
         mask = np.asarray(mask)
         if mask.dtype == np.bool_:
             n = len(self)
+            if len(mask) != n:
+                raise ValueError(f"keep: a mask of {len(mask)} for {n} particles")
             runs = _kept_runs(mask, n)
             m = int(runs[:, 1].sum())
             for k in FIELDS:
@@ -190,9 +192,8 @@ def _cell_id_order(cell, pid, nc):
 
 @njit(cache=True)
 def _kept_runs(mask, n):
-    """The runs of consecutive True in mask[:n] that must move: (start, length) rows, the first
-    run dropped if it starts at 0 (it stays where it is; its length is kept in row 0 with start
-    -1 so that the lengths still add up to the kept count)."""
+    """The runs of consecutive True in mask[:n] as (start, length) rows, in order; a run that
+    starts at 0 stays where it is and gets start -1 (its length still counts)."""
     count = 0
     for i in range(n):
         if mask[i] and (i == 0 or not mask[i - 1]):
@@ -812,6 +813,8 @@ def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts
     field kick (nl, d), also v -= coef kick(x_p) in the same pass."""
     if kick is None:
         v, kick = np.empty((0, x.shape[1])), np.empty((0, x.shape[1]))
+    elif kick.shape != V.shape or v.shape != x.shape:
+        raise ValueError(f"substeps: kick {kick.shape} / v {v.shape} against V {V.shape} / x {x.shape}")
     _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v,
               np.ascontiguousarray(kick, dtype=np.float64), float(coef), _dim(x))
 
@@ -837,8 +840,10 @@ def interpolate(f, x, cell, cells, bary, out):
 def correct(corr, V, alpha, x, cell, cells, bary, v):
     """The particle velocities' FLIP update with a PIC blend, in one pass: v_p += corr(x_p), then
     v_p = (1 - alpha) v_p + alpha V(x_p) if alpha > 0 (corr, V nodal (nl, d))."""
-    _correct(np.ascontiguousarray(corr, dtype=np.float64), V, float(alpha), x, cell, cells, bary,
-             v, _dim(x))
+    if corr.shape != V.shape or V.shape[1] != x.shape[1] or v.shape != x.shape:
+        raise ValueError(f"correct: corr {corr.shape}, V {V.shape}, v {v.shape}, x {x.shape}")
+    _correct(np.ascontiguousarray(corr, dtype=np.float64), np.ascontiguousarray(V, dtype=np.float64),
+             float(alpha), x, cell, cells, bary, v, _dim(x))
 
 
 def n_pattern(d):
@@ -875,7 +880,9 @@ def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, tol, D):
     """Counts per owned sub-element (n_own_cells, d + 1), the particles to keep (in every
     sub-element with more than pmax, all but the pmax of smallest id) and the audit of the set:
     the index of the first particle not inside an owned cell (barycentric coordinates >= -tol),
-    or -1; such a particle is kept and not counted."""
+    or -1.  A particle in a cell the rank does not own is kept and not counted; one outside its
+    owned cell is counted in that cell (and may be deleted with the largest ids).  The audit is
+    of the set before the deletions (the per-step check used to run after them)."""
     d = len(D)
     xp = np.empty(d)
     lam = np.empty(d + 1)

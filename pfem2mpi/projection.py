@@ -157,7 +157,12 @@ def _fit(mom, fallback, out, min_det, D):
 def moments(x, f, cell, cells, bary, points, mom, minus=None):
     """Add each particle's weighted moments (x, f (n, d)) to the node of its sub-element; with a
     nodal field minus (nl, d) the value projected is f_p - minus(x_p)."""
-    minus = np.empty((0, x.shape[1])) if minus is None else minus
+    if minus is None:
+        minus = np.empty((0, x.shape[1]))
+    elif minus.shape != (len(points), x.shape[1]):
+        raise ValueError(f"moments: minus {minus.shape}, expected {(len(points), x.shape[1])}")
+    else:
+        minus = np.ascontiguousarray(minus, dtype=np.float64)
     _moments(x, f, cell, cells, bary, points, mom, minus, DIM[x.shape[1]])
 
 

@@ -417,7 +417,7 @@ class Solver:
             s.deleted += self.comm.allreduce(r.deleted, op=MPI.SUM)
         s.t = t1
         s.step += 1
-        self.reseeded = (s.step, r)      # the particle audit of this step, for health()
+        self.reseeded = (s.parts, s.step, r)      # the audit of this set at this step, for health()
         return V0
 
     def acceleration(self, s, VD0, VD1):
@@ -484,7 +484,8 @@ class Solver:
             self.a_interior.update()
 
     def streamlines(self, s, Vs, As):
-        """II: (trapezoidal: the departure half of grad p^n first) the particles follow Vs with
+        """II: (trapezoidal: the departure half of grad p^n first, given to the particles in the
+        sub-step count's pass and so timed in II since 2026-12-18) the particles follow Vs with
         sub-steps, integrating As along the same path (X-IVAS), migrating between ranks; those
         that leave through an open boundary are removed and counted."""
         mesh, parts, dt = self.mesh, s.parts, self.dt
@@ -675,8 +676,8 @@ class Solver:
                    f"{int(m.cell_gid[j])} at {point_str(m.points[m.cells[j]].mean(axis=0))}")
         else:
             pt = s.parts
-            step, r = self.reseeded if self.reseeded is not None else (None, None)
-            if step == s.step:       # the reseeding's pass audited the set
+            parts, step, r = self.reseeded if self.reseeded is not None else (None, None, None)
+            if parts is pt and step == s.step:       # the reseeding's pass audited this set
                 stray, counts = r.stray, r.counts
             else:
                 first, counts = P.audit(pt.x, pt.cell, m.bary, m.n_own_cells, AUDIT_TOL)

@@ -196,7 +196,7 @@ def test_stage_memory_script_prints_every_stage(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     rows = {l[:24].strip(): l[24:].split() for l in r.stdout.splitlines()[1:] if l.strip()}
     assert set(rows) == {"set-up (operators)", "acceleration", "streamlines", "projection",
-                         "viscous", "pressure", "correction", "reseed", "sort (every 20 steps)"}
+                         "viscous", "pressure", "correction", "reseed", "sort"}
     for name, cols in rows.items():         # "rise / peak" for each of the two ranks
         rise = [float(cols[0]), float(cols[3])]
         peak = [float(cols[2]), float(cols[5])]

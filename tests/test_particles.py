@@ -517,8 +517,9 @@ def test_warmup_3d():
     """run(dim=3) compiles the kernels for D = DIM[3] (a 3-tuple: the last argument's type)."""
     from pfem2mpi._warmup import run
     run(dim=3)
+    from pfem2mpi.projection import _moments
     for k in (P._advect, P._substeps, P._interpolate, P._backtrack, P._audit, P._subelement,
-              P._reseed_plan, P._cell_forms):
+              P._reseed_plan, P._cell_forms, P._correct, _moments):
         assert 3 in [sig[-1].count for sig in k.signatures], k
 
 
@@ -663,6 +664,21 @@ def test_substeps_with_the_departure_kick(cavity):
                dts, v=v, kick=G, coef=0.5)
     assert nsub[0] == 5 and dts[0] == pytest.approx(dt / 5)
     assert np.allclose(v[0], [0.0, 0.0], rtol=0, atol=1e-14)
+    # a whole set: the same bits as interpolate-then-subtract, the sub-steps as without the kick
+    parts = P.initial_particles(m, 2, np.zeros((len(m.points), 2)))
+    rng = np.random.default_rng(6)
+    V, G = rng.normal(size=(2, len(m.points), 2))
+    v0 = rng.normal(size=parts.x.shape)
+    n0, d0 = np.zeros(len(parts), np.int32), np.zeros(len(parts))
+    P.substeps(parts.x, parts.cell, V, 0.05, 0.25, 50, m.points, m.cells, m.bary, m.h, n0, d0)
+    g = np.empty_like(v0)
+    P.interpolate(G, parts.x, parts.cell, m.cells, m.bary, g)
+    want = v0 - 0.3 * g
+    v, n1, d1 = v0.copy(), np.zeros_like(n0), np.zeros_like(d0)
+    P.substeps(parts.x, parts.cell, V, 0.05, 0.25, 50, m.points, m.cells, m.bary, m.h, n1, d1,
+               v=v, kick=G, coef=0.3)
+    assert np.array_equal(v, want) and np.array_equal(n0, n1) and np.array_equal(d0, d1)
+    assert n0.max() > 1
 
 
 def test_sort_is_by_cell_then_id():
@@ -723,3 +739,19 @@ def test_keep_mask_moves_runs_in_order(frac):
         assert len(parts) == int(mask.sum())
         for k in P.FIELDS:
             assert np.array_equal(getattr(parts, k), want[k]), (n, k)
+    # buffers longer than the set, and runs longer than gaps of more than 64 values (the chunked
+    # slices): remove 70, keep 500, remove 3, keep 200, ...
+    n = 1500
+    parts = P.Particles(n, dim=3, x=rng.normal(size=(n, 3)), v=rng.normal(size=(n, 3)),
+                        pid=np.arange(n), cell=rng.integers(0, 9, n), dts=rng.normal(size=n),
+                        nsub=rng.integers(0, 9, n), status=rng.integers(0, 5, n))
+    parts.reserve(2 * n)
+    assert len(parts._buf["x"]) > n
+    mask = np.zeros(n, dtype=bool)
+    mask[70:570] = mask[573:773] = mask[1000:1400] = mask[1401:1402] = True
+    want = {k: getattr(parts, k)[mask].copy() for k in P.FIELDS}
+    parts.keep(mask)
+    for k in P.FIELDS:
+        assert np.array_equal(getattr(parts, k), want[k]), k
+    with pytest.raises(ValueError):
+        parts.keep(np.ones(3, dtype=bool))
