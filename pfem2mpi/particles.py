@@ -740,6 +740,18 @@ def _subelement(x, cell, bary, D):
 
 
 @njit(cache=True)
+def _inside(x, p, bary, c, xp, lam, tol, D):
+    """Whether particle p lies in cell c (barycentric coordinates >= -tol); lam gets them."""
+    for a in range(len(D)):
+        xp[a] = x[p, a]
+    _lam(bary, c, xp, lam, D)
+    lo = lam[0]
+    for k in range(1, len(D) + 1):
+        lo = min(lo, lam[k])
+    return lo >= -tol
+
+
+@njit(cache=True)
 def _audit(x, cell, bary, n_own_cells, tol, D):
     """Invariants of the particle set after a step: every particle sits in an owned cell and
     inside it (barycentric coordinates >= -tol), and the count per sub-element.  Returns
@@ -755,13 +767,7 @@ def _audit(x, cell, bary, n_own_cells, tol, D):
             if bad < 0:
                 bad = p
             continue
-        for a in range(d):
-            xp[a] = x[p, a]
-        _lam(bary, c, xp, lam, D)
-        lo = lam[0]
-        for k in range(1, d + 1):
-            lo = min(lo, lam[k])
-        if lo < -tol and bad < 0:
+        if not _inside(x, p, bary, c, xp, lam, tol, D) and bad < 0:
             bad = p
         counts[c, _argmax(lam, D)] += 1
     return bad, counts
@@ -897,13 +903,7 @@ def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, tol, D):
             if bad < 0:
                 bad = p
             continue
-        for a in range(d):
-            xp[a] = x[p, a]
-        _lam(bary, c, xp, lam, D)
-        lo = lam[0]
-        for k in range(1, d + 1):
-            lo = min(lo, lam[k])
-        if lo < -tol and bad < 0:
+        if not _inside(x, p, bary, c, xp, lam, tol, D) and bad < 0:
             bad = p
         key[p] = c * (d + 1) + _argmax(lam, D)
         count[key[p]] += 1
