@@ -50,7 +50,8 @@ def measured(rec, name, fn):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("case")
-    ap.add_argument("--steps", type=int, default=21, help="21: includes particle sorts (every solver.SORT_EVERY steps)")
+    ap.add_argument("--steps", type=int, default=21,
+                    help="21: includes particle sorts (every solver.SORT_EVERY steps)")
     ap.add_argument("--set", action="append", default=[])
     a = ap.parse_args()
     comm = MPI.COMM_WORLD

@@ -842,7 +842,6 @@ def interpolate(f, x, cell, cells, bary, out):
     _interpolate(f, x, cell, cells, bary, out, _dim(x))
 
 
-# ---------------------------------------------------------------------------- seeding
 def correct(corr, V, alpha, x, cell, cells, bary, v):
     """The particle velocities' FLIP update with a PIC blend, in one pass: v_p += corr(x_p), then
     v_p = (1 - alpha) v_p + alpha V(x_p) if alpha > 0 (corr, V nodal (nl, d))."""
@@ -852,6 +851,7 @@ def correct(corr, V, alpha, x, cell, cells, bary, v):
              float(alpha), x, cell, cells, bary, v, _dim(x))
 
 
+# ---------------------------------------------------------------------------- seeding
 def n_pattern(d):
     """NPAT: pattern points (the most particles seeded) per sub-element."""
     return len(PATTERNS[d])

@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 
 from .parallel import sum_ghosts
-from .particles import DIM
+from .particles import DIM, _interp
 
 
 def nmom(d):
@@ -59,14 +59,13 @@ def _moments(x, f, cell, cells, bary, points, mom, minus, D):
         for j in range(1, d + 1):
             if lam[j] > lam[k]:
                 k = j
-        for a in range(d):
-            fp[a] = f[p, a]
-        if sub:             # (the sum in the order of particles._interp, bit for bit)
+        if sub:
+            _interp(minus, cells, c, lam, fp, D)
             for a in range(d):
-                s = lam[0] * minus[cells[c, 0], a]
-                for j in range(1, d + 1):
-                    s += lam[j] * minus[cells[c, j], a]
-                fp[a] -= s
+                fp[a] = f[p, a] - fp[a]
+        else:
+            for a in range(d):
+                fp[a] = f[p, a]
         i = cells[c, k]
         w = lam[k]
         for a in range(d):

@@ -324,7 +324,7 @@ class Solver:
         self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
         np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
         self.counters = Counters(setup_seconds=setup_seconds)
-        self.reseeded = None       # (step, particles.Reseeded) of the last reseeding
+        self.reseeded = None       # (particles, step, particles.Reseeded) of the last reseeding
         self.timer = Timer(self.counters)
         # work fields
         self.A = Nodal(mesh, d)
