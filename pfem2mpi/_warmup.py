@@ -38,6 +38,20 @@ def run(dim=2):
     P.backtrack(nodes, np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, m.points, m.cells, m.bary,
                 m.nbr, kind, np.ones(4), np.zeros((4, 2)))
     _cellops(m.cells, m.area, m.bary, V)
+    _assembly(m)
+
+
+def _assembly(m):
+    """fem.assemble's kernels (one compilation for every dimension): AIJ with its lift, SBAIJ."""
+    from . import fem
+    d = m.dim
+    fixed = np.zeros(len(m.points) * d, dtype=bool)
+    fixed[:d] = True
+    for M in (fem.assemble(m, lambda sl: fem.element_laplace(m.area[sl], m.grad[sl]), 1, 1,
+                           fixed[::d], fixed[::d], lift=True)
+              + (fem.assemble(m, lambda sl: fem.element_vector_mass(m.area[sl], d + 1, d), d, d,
+                              fixed, fixed, symmetric=True),)):
+        M.destroy()
 
 
 def _run3():

@@ -11,7 +11,7 @@ touching an owned node is local (see mesh.py), so no entries travel between rank
 exact non-zero pattern is known before the PETSc matrix is created.
 """
 import numpy as np
-import scipy.sparse as sp
+from numba import njit
 from petsc4py import PETSc
 
 
@@ -90,102 +90,271 @@ def local_dofs(cells, bs):
     return (cells[:, :, None] * bs + np.arange(bs)).reshape(len(cells), -1)
 
 
-# Cells per block of element matrices.  Assembling all local cells at once held (cells x (n d)^2)
-# element values plus their int64 row and column indices several times over: in 3D (144 values
-# per tetrahedron of the viscous system, about 23 tetrahedra per node) that was most of a run's
-# peak memory (about 90 KB per node).  In blocks, only one block's triplets are alive.
-ASSEMBLY_CHUNK = 16_384
+# Cells per block of element matrices: only one block's element values are alive at a time (the
+# 3D viscous system has 144 values per tetrahedron, about 23 tetrahedra per node).
+ASSEMBLY_CHUNK = 4096
 
 
-def assemble(mesh, element, rbs, cbs, chunk=ASSEMBLY_CHUNK):
+def assemble(mesh, element, rbs, cbs, fixed_rows=None, fixed_cols=None, lift=False,
+             symmetric=False, chunk=ASSEMBLY_CHUNK):
     """The owned rows of the operator whose element matrices `element(sl)` gives for the cells
-    mesh.cells[sl] ((cells, (d + 1) rbs, (d + 1) cbs) arrays), summed block by block of `chunk`
-    cells.  Returns an Assembled (local row dofs x local column dofs)."""
-    nrows, ncols = mesh.n_own_nodes * rbs, len(mesh.points) * cbs
-    blocks = []
-    for lo in range(0, len(mesh.cells), chunk):
-        sl = slice(lo, min(lo + chunk, len(mesh.cells)))
-        emat = element(sl)
-        r = local_dofs(mesh.cells[sl], rbs)
-        c = local_dofs(mesh.cells[sl], cbs)
-        R = np.broadcast_to(r[:, :, None], emat.shape).ravel()
-        C = np.broadcast_to(c[:, None, :], emat.shape).ravel()
-        keep = R < nrows
-        # summed within the block (zeros kept: the pattern is every element coupling)
-        b = sp.coo_matrix((emat.ravel()[keep], (R[keep], C[keep])), shape=(nrows, ncols)).tocsr()
-        blocks.append(b.tocoo())
-        del emat, R, C, keep, b
-    rows = np.concatenate([b.row for b in blocks]) if blocks else np.zeros(0, np.int32)
-    cols = np.concatenate([b.col for b in blocks]) if blocks else np.zeros(0, np.int32)
-    vals = np.concatenate([b.data for b in blocks]) if blocks else np.zeros(0)
-    del blocks
-    csr = sp.csr_matrix((vals, (rows, cols)), shape=(nrows, ncols))
-    csr.sum_duplicates()
-    return Assembled(mesh, csr, rbs, cbs)
+    mesh.cells[sl] ((cells, (d + 1) rbs, (d + 1) cbs) arrays), as a PETSc matrix (mesh.comm,
+    global numbering), added straight into its final compressed rows: the pattern is every
+    element coupling (zeros kept) from the node graph (node_graph), the values summed cell by
+    cell, block by block of `chunk` cells (no triplets, no scipy copies: the set-up's peak was
+    the assembly's, about 190 MB a rank above its result on DFG 3D-1Z).
 
-
-class Assembled:
-    """The owned rows of an assembled operator: a scipy CSR matrix in local row / local column
-    dof numbers (every coupling of the local cells kept, zeros included)."""
-
-    def __init__(self, mesh, csr, rbs, cbs):
-        self.mesh, self.csr, self.rbs, self.cbs = mesh, csr, rbs, cbs
-
-    def eliminate(self, fixed_rows, fixed_cols, lift=True):
-        """Split for Dirichlet conditions given as boolean masks over local dofs.
-
-        Returns (A, lift): A has the fixed rows and columns removed and 1 on their diagonal;
-        lift holds the free-row, fixed-column entries, so that A x = b - lift x_fixed (None
-        when lift=False: not built).
-        """
-        coo = self.csr.tocoo()
-        fr, fc = fixed_rows[coo.row], fixed_cols[coo.col]
-        n_own = self.mesh.n_own_nodes * self.rbs
-        diag = np.flatnonzero(fixed_rows[:n_own])
-
-        def part(mask, extra=()):
-            r, c, v = coo.row[mask], coo.col[mask], coo.data[mask]
-            if len(extra):
-                r, c, v = (np.concatenate([r, extra]), np.concatenate([c, extra]),
-                           np.concatenate([v, np.ones(len(extra))]))
-            csr = sp.csr_matrix((v, (r, c)), shape=self.csr.shape)
-            csr.sum_duplicates()
-            return Assembled(self.mesh, csr, self.rbs, self.cbs)
-        return part(~fr & ~fc, diag), (part(~fr & fc) if lift else None)
-
-    def petsc(self, comm, symmetric=False):
-        """A preallocated, assembled PETSc matrix in the global (PETSc) numbering: AIJ, or for a
-        symmetric operator (symmetric=True) SBAIJ, the blocks of d x d (the node's velocity
-        components; 1 x 1 for a scalar) on and above the diagonal: the viscous system of 3D,
-        135 stored entries per node in AIJ, keeps 2.6 times fewer bytes and multiplies as fast
-        (README, Performance: memory)."""
-        m = self.mesh
-        gcol = (m.node_gid[:, None] * self.cbs + np.arange(self.cbs)).ravel()
-        nr, nc = m.n_own_nodes * self.rbs, m.n_own_nodes * self.cbs
-        size = ((nr, m.n_nodes * self.rbs), (nc, m.n_nodes * self.cbs))
-        coo = self.csr.tocoo()
-        row, col, val = coo.row, gcol[coo.col], coo.data
-        del coo
-        if symmetric:
-            bs = self.rbs
-            assert bs == self.cbs
-            upper = col // bs >= row // bs + m.node_range[0]
-            row, col, val = row[upper], col[upper], val[upper]
-        csr = sp.csr_matrix((val, (row, col)), shape=(nr, m.n_nodes * self.cbs))
-        del row, col, val
-        csr.sum_duplicates()
-        csr.sort_indices()
-        if symmetric:
-            b = csr.tobsr(blocksize=(bs, bs))
-            del csr
-            b.sort_indices()
-            A = PETSc.Mat().createSBAIJ(size=size, bsize=bs, csr=(b.indptr.astype(PETSc.IntType),
-                                        b.indices.astype(PETSc.IntType), b.data.ravel()), comm=comm)
-        else:
-            A = PETSc.Mat().createAIJ(size=size, csr=(csr.indptr.astype(PETSc.IntType),
-                                      csr.indices.astype(PETSc.IntType), csr.data), comm=comm)
+    Dirichlet conditions (boolean masks over local row / column dofs; None: none fixed): the
+    fixed rows and columns are left out and the fixed own rows get 1 on their diagonal, so
+    that A x = b - L x_fixed; with lift=True also L, the free rows and fixed columns, and
+    (A, L) is returned.  symmetric=True stores a square operator as SBAIJ, its d x d blocks
+    (the node's components) on and above the diagonal: the viscous system of 3D, 135 stored
+    entries per node in AIJ, keeps 2.6 times fewer bytes and multiplies as fast (README,
+    Performance: memory)."""
+    nl = len(mesh.points)
+    frow = np.zeros(nl * rbs, bool) if fixed_rows is None else np.asarray(fixed_rows, bool)
+    fcol = np.zeros(nl * cbs, bool) if fixed_cols is None else np.asarray(fixed_cols, bool)
+    n_own = mesh.n_own_nodes
+    cells, gid = mesh.cells, mesh.node_gid.astype(np.int64)
+    gptr, gnbr = node_graph(cells, n_own, gid)
+    size = ((n_own * rbs, mesh.n_nodes * rbs), (n_own * cbs, mesh.n_nodes * cbs))
+    if symmetric:
+        assert rbs == cbs and not lift
+        bs = rbs
+        ptr, idx = _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol)
+        data = np.zeros((len(idx), bs, bs))
+        for lo in range(0, len(cells), chunk):
+            sl = slice(lo, min(lo + chunk, len(cells)))
+            _add_blocks(cells[sl], element(sl), n_own, bs, gid, frow, fcol, ptr, idx, data)
+        _unit_diagonal_blocks(n_own, bs, gid, frow, ptr, idx, data)
+        A = PETSc.Mat().createSBAIJ(size=size, bsize=bs, comm=mesh.comm, csr=(
+            ptr.astype(PETSc.IntType), idx.astype(PETSc.IntType), data.reshape(-1)))
         A.assemble()
         return A
+    ptr, idx = _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, False)
+    lptr, lidx = _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, True) if lift \
+        else (np.zeros(1, np.int64), np.zeros(0, np.int64))
+    data, ldata = np.zeros(len(idx)), np.zeros(len(lidx))
+    for lo in range(0, len(cells), chunk):
+        sl = slice(lo, min(lo + chunk, len(cells)))
+        _add_points(cells[sl], element(sl), n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data,
+                    lift, lptr, lidx, ldata)
+    if rbs == cbs:
+        _unit_diagonal(n_own, rbs, gid, frow, ptr, idx, data)
+    mats = []
+    for p, i, v in ((ptr, idx, data), (lptr, lidx, ldata))[:1 + bool(lift)]:
+        M = PETSc.Mat().createAIJ(size=size, comm=mesh.comm, csr=(
+            p.astype(PETSc.IntType), i.astype(PETSc.IntType), v))
+        M.assemble()
+        mats.append(M)
+    return (mats[0], mats[1]) if lift else mats[0]
+
+
+def node_graph(cells, n_own, gid):
+    """For every owned node i (local ids 0 .. n_own - 1), the local nodes sharing a cell with it,
+    itself included, in increasing PETSc number gid: (ptr (n_own + 1,), nbr) in compressed rows."""
+    inc_ptr, inc = _incidence(cells, n_own)
+    ptr = np.zeros(n_own + 1, np.int64)
+    _node_rows(cells, inc_ptr, inc, gid, ptr, np.zeros(0, np.int64), False)
+    np.cumsum(ptr, out=ptr)
+    nbr = np.empty(ptr[-1], np.int64)
+    _node_rows(cells, inc_ptr, inc, gid, ptr, nbr, True)
+    return ptr, nbr
+
+
+@njit(cache=True)
+def _incidence(cells, n_own):
+    """The cells at each owned node, compressed rows."""
+    ptr = np.zeros(n_own + 1, np.int64)
+    for c in range(cells.shape[0]):
+        for k in range(cells.shape[1]):
+            if cells[c, k] < n_own:
+                ptr[cells[c, k] + 1] += 1
+    for i in range(n_own):
+        ptr[i + 1] += ptr[i]
+    inc = np.empty(ptr[n_own], np.int64)
+    fill = ptr[:-1].copy()
+    for c in range(cells.shape[0]):
+        for k in range(cells.shape[1]):
+            i = cells[c, k]
+            if i < n_own:
+                inc[fill[i]] = c
+                fill[i] += 1
+    return ptr, inc
+
+
+@njit(cache=True)
+def _node_rows(cells, inc_ptr, inc, gid, ptr, nbr, write):
+    """Count (write=False: ptr[i + 1] = count) or write (ptr the row starts) the distinct
+    neighbours of each owned node, sorted by gid (insertion sort of the row's few entries)."""
+    n = cells.shape[1]
+    n_own = len(inc_ptr) - 1
+    most = 0
+    for i in range(n_own):
+        most = max(most, inc_ptr[i + 1] - inc_ptr[i])
+    row = np.empty(most * n, np.int64)
+    for i in range(n_own):
+        m = 0
+        for q in range(inc_ptr[i], inc_ptr[i + 1]):
+            for k in range(n):
+                j = cells[inc[q], k]
+                # insert j by gid unless present
+                pos = m
+                while pos > 0 and gid[row[pos - 1]] > gid[j]:
+                    pos -= 1
+                if pos > 0 and row[pos - 1] == j:
+                    continue
+                for t in range(m, pos, -1):
+                    row[t] = row[t - 1]
+                row[pos] = j
+                m += 1
+        if write:
+            nbr[ptr[i]:ptr[i] + m] = row[:m]
+        else:
+            ptr[i + 1] = m
+
+
+@njit(cache=True)
+def _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, lift):
+    """Compressed rows of the owned dofs, columns in global dof numbers (increasing): the free
+    rows' free columns and the fixed rows' diagonal (lift=False), or the free rows' fixed
+    columns (lift=True)."""
+    ptr = np.zeros(n_own * rbs + 1, np.int64)
+    for write in range(2):
+        if write:
+            for r in range(n_own * rbs):
+                ptr[r + 1] += ptr[r]
+            idx = np.empty(ptr[-1], np.int64)
+        else:
+            idx = np.empty(0, np.int64)
+        for i in range(n_own):
+            for a in range(rbs):
+                r = i * rbs + a
+                m = 0
+                if frow[r]:
+                    if not lift and rbs == cbs:
+                        if write:
+                            idx[ptr[r]] = gid[i] * cbs + a
+                        m = 1
+                else:
+                    for q in range(gptr[i], gptr[i + 1]):
+                        j = gnbr[q]
+                        for b in range(cbs):
+                            if fcol[j * cbs + b] == lift:
+                                if write:
+                                    idx[ptr[r] + m] = gid[j] * cbs + b
+                                m += 1
+                if not write:
+                    ptr[r + 1] = m
+    return ptr, idx
+
+
+@njit(cache=True)
+def _find(idx, lo, hi, col):
+    """Position of col in the increasing idx[lo:hi] (it is there)."""
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if idx[mid] > col:
+            hi = mid
+        else:
+            lo = mid
+    return lo
+
+
+@njit(cache=True)
+def _add_points(cells, emat, n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data, lift, lptr, lidx,
+                ldata):
+    n = cells.shape[1]
+    for c in range(cells.shape[0]):
+        for vi in range(n):
+            i = cells[c, vi]
+            if i >= n_own:
+                continue
+            for a in range(rbs):
+                r = i * rbs + a
+                if frow[r]:
+                    continue
+                for vj in range(n):
+                    j = cells[c, vj]
+                    for b in range(cbs):
+                        col = gid[j] * cbs + b
+                        e = emat[c, vi * rbs + a, vj * cbs + b]
+                        if not fcol[j * cbs + b]:
+                            data[_find(idx, ptr[r], ptr[r + 1], col)] += e
+                        elif lift:
+                            ldata[_find(lidx, lptr[r], lptr[r + 1], col)] += e
+
+
+@njit(cache=True)
+def _unit_diagonal(n_own, bs, gid, frow, ptr, idx, data):
+    for r in range(n_own * bs):
+        if frow[r]:
+            data[_find(idx, ptr[r], ptr[r + 1], gid[r // bs] * bs + r % bs)] = 1.0
+
+
+@njit(cache=True)
+def _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol):
+    """Compressed block rows of the owned nodes, block columns (global node numbers,
+    increasing) on and above the diagonal: the diagonal block and every block with a free row
+    and a free column."""
+    ptr = np.zeros(n_own + 1, np.int64)
+    for write in range(2):
+        if write:
+            for i in range(n_own):
+                ptr[i + 1] += ptr[i]
+            idx = np.empty(ptr[-1], np.int64)
+        else:
+            idx = np.empty(0, np.int64)
+        for i in range(n_own):
+            m = 0
+            for q in range(gptr[i], gptr[i + 1]):
+                j = gnbr[q]
+                if gid[j] < gid[i]:
+                    continue
+                keep = j == i
+                for a in range(bs):
+                    for b in range(bs):
+                        if not frow[i * bs + a] and not fcol[j * bs + b]:
+                            keep = True
+                if keep:
+                    if write:
+                        idx[ptr[i] + m] = gid[j]
+                    m += 1
+            if not write:
+                ptr[i + 1] = m
+    return ptr, idx
+
+
+@njit(cache=True)
+def _add_blocks(cells, emat, n_own, bs, gid, frow, fcol, ptr, idx, data):
+    n = cells.shape[1]
+    for c in range(cells.shape[0]):
+        for vi in range(n):
+            i = cells[c, vi]
+            if i >= n_own:
+                continue
+            for vj in range(n):
+                j = cells[c, vj]
+                if gid[j] < gid[i]:
+                    continue
+                pos = -1
+                for a in range(bs):
+                    if frow[i * bs + a]:
+                        continue
+                    for b in range(bs):
+                        if not fcol[j * bs + b]:
+                            if pos < 0:
+                                pos = _find(idx, ptr[i], ptr[i + 1], gid[j])
+                            data[pos, a, b] += emat[c, vi * bs + a, vj * bs + b]
+
+
+@njit(cache=True)
+def _unit_diagonal_blocks(n_own, bs, gid, frow, ptr, idx, data):
+    for i in range(n_own):
+        pos = _find(idx, ptr[i], ptr[i + 1], gid[i])
+        for a in range(bs):
+            if frow[i * bs + a]:
+                data[pos, a, a] = 1.0
 
 
 REDUNDANT_MAX_ROWS = 100_000

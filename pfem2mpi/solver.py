@@ -166,9 +166,6 @@ def build_operators(mesh, bc, case, dt):
     n = d + 1
     tau = fem.stabilisation_tau(mesh.h, mu / rho, dt)
 
-    def assembled(element, rbs, cbs):     # element(sl): the element matrices of cells[sl]
-        return fem.assemble(mesh, element, rbs, cbs)
-
     def vel(sl):                          # rho M + theta_v dt K
         return (rho * fem.element_vector_mass(area[sl], n, d)
                 + th_v * dt * fem.element_viscous(area[sl], grad[sl], mu))
@@ -184,24 +181,20 @@ def build_operators(mesh, bc, case, dt):
         if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
             opts.setValue(k.lstrip("-"), v)
     vfix = bc.vel_dof_mask(len(mesh.points), d)
-    Av, _ = assembled(vel, d, d).eliminate(vfix, vfix, lift=False)   # no M: Solver.viscous
-    # CG + Jacobi (3D) needs only products and the diagonal: the upper d x d blocks (SBAIJ)
-    A_v = Av.petsc(comm, symmetric=fem.default_iterative("vel_", d, mesh.n_nodes * d))
-    del Av
+    # no M and no lift: Solver.viscous.  CG + Jacobi (3D) needs only products and the diagonal:
+    # the upper d x d blocks (SBAIJ)
+    A_v = fem.assemble(mesh, vel, d, d, vfix, vfix,
+                       symmetric=fem.default_iterative("vel_", d, mesh.n_nodes * d))
     pfix = bc.p_mask(len(mesh.points))
-    Ap, p_lift = assembled(pres, 1, 1).eliminate(pfix, pfix)
+    A, p_lift = fem.assemble(mesh, pres, 1, 1, pfix, pfix, lift=True)
     mem = {}                          # resident MB each solver's set-up added (factor, AMG)
     m0 = rss_mb()
     ksp_v = fem.constant_solver(comm, A_v, "vel_", d)
     mem["vel_"] = rss_mb() - m0
-    A = Ap.petsc(comm)
-    del Ap
     m0 = rss_mb()
     ksp_p = fem.constant_solver(comm, A, "p_", d)
     mem["p_"] = rss_mb() - m0
-
-    p_lift = p_lift.petsc(comm)
-    release_freed_memory()            # the assembly's triplets and the factorisation's work
+    release_freed_memory()            # the factorisation's work
     ml = np.zeros(len(mesh.points))
     np.add.at(ml, mesh.cells, fem.element_lumped_mass(area, n))
     return Operators(K, G, P_rhs, A_v, th_v * dt, p_lift, ksp_v, ksp_p,

@@ -15,7 +15,7 @@ from test_tet import _box_mesh
 
 def _product(whole, element, rbs, cbs, u_mid):
     """The assembled matrix of `element` times u (by mesh node id), by mesh node id."""
-    A = fem.assemble(whole, element, rbs, cbs).petsc(MPI.COMM_SELF)
+    A = fem.assemble(whole, element, rbs, cbs)
     x = A.createVecRight()
     x.setArray(u_mid[whole.node_mid].ravel())          # one part: local order = PETSc order
     y = A.createVecLeft()

@@ -85,8 +85,8 @@ def square_mesh(n=6):
 def test_assembled_operators_serial():
     gm = square_mesh()
     m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
-    M = fem.assemble(m, lambda sl: fem.element_mass(m.area[sl]), 1, 1).petsc(MPI.COMM_SELF)
-    L = fem.assemble(m, lambda sl: fem.element_laplace(m.area[sl], m.grad[sl]), 1, 1).petsc(MPI.COMM_SELF)
+    M = fem.assemble(m, lambda sl: fem.element_mass(m.area[sl]), 1, 1)
+    L = fem.assemble(m, lambda sl: fem.element_laplace(m.area[sl], m.grad[sl]), 1, 1)
     one = M.createVecRight()
     one.set(1.0)
     r = M.createVecLeft()
@@ -104,29 +104,71 @@ def test_assembly_in_blocks_equals_assembly_at_once():
 
     def visc(sl):
         return fem.element_viscous(m.area[sl], m.grad[sl], 0.3)
-    whole = fem.assemble(m, visc, d, d, chunk=len(m.cells)).csr
-    blocks = fem.assemble(m, visc, d, d, chunk=7).csr
-    assert len(m.cells) > 20 and whole.nnz == blocks.nnz
-    assert np.array_equal(whole.indptr, blocks.indptr) and np.array_equal(whole.indices, blocks.indices)
-    assert np.abs((whole - blocks).toarray()).max() <= 1e-15 * np.abs(whole.data).max()
+    wp, wi, wv = fem.assemble(m, visc, d, d, chunk=len(m.cells)).getValuesCSR()
+    bp, bi, bv = fem.assemble(m, visc, d, d, chunk=7).getValuesCSR()
+    assert len(m.cells) > 20 and len(wi) == len(bi)
+    assert np.array_equal(wp, bp) and np.array_equal(wi, bi)
+    assert np.abs(wv - bv).max() <= 1e-15 * np.abs(wv).max()
     # every element coupling is in the pattern: (d+1)^2 node pairs per cell, d^2 dofs each
     pairs = {(a, b) for c in m.cells for a in c for b in c}
-    assert whole.nnz == len(pairs) * d * d
+    assert len(wi) == len(pairs) * d * d
+
+
+def test_node_graph_by_hand():
+    """Two triangles (0 1 2), (1 3 2) with nodes 0..2 owned: each owned node's neighbours,
+    itself included, in increasing PETSc number (here gid = 3 - local id)."""
+    cells = np.array([[0, 1, 2], [1, 3, 2]])
+    gid = np.array([3, 2, 1, 0])
+    ptr, nbr = fem.node_graph(cells, 3, gid)
+    assert ptr.tolist() == [0, 3, 7, 11]
+    assert nbr.tolist() == [2, 1, 0, 3, 2, 1, 0, 3, 2, 1, 0]
 
 
 def test_elimination_keeps_symmetry_and_lifts():
     gm = square_mesh(3)
     m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
-    t = fem.assemble(m, lambda sl: fem.element_laplace(m.area[sl], m.grad[sl]), 1, 1)
+
+    def lap(sl):
+        return fem.element_laplace(m.area[sl], m.grad[sl])
     fixed = m.node_bnd > 0
-    A, lift = t.eliminate(fixed, fixed)
-    Ad = A.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
+    A, lift = fem.assemble(m, lap, 1, 1, fixed, fixed, lift=True)
+    Ad = A.convert("dense").getDenseArray()
     assert np.allclose(Ad, Ad.T)
     assert np.allclose(np.diag(Ad)[fixed], 1.0)
     assert np.allclose(Ad[fixed][:, ~fixed], 0.0)
-    full = t.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
-    Ld = lift.petsc(MPI.COMM_SELF).convert("dense").getDenseArray()
+    full = fem.assemble(m, lap, 1, 1).convert("dense").getDenseArray()
+    assert np.allclose(Ad[~fixed][:, ~fixed], full[~fixed][:, ~fixed])
+    Ld = lift.convert("dense").getDenseArray()
     assert np.allclose(Ld[~fixed][:, fixed], full[~fixed][:, fixed])
+    assert np.abs(Ld[fixed]).max() == 0.0 and np.abs(Ld[:, ~fixed]).max() == 0.0
+
+
+def test_symmetric_storage_is_the_same_operator():
+    """The SBAIJ upper blocks (symmetric=True) hold the AIJ matrix, with one velocity component
+    fixed at some nodes (partly fixed blocks) and both at others."""
+    gm = square_mesh(5)
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    d = m.dim
+
+    def vel(sl):
+        return (2.0 * fem.element_vector_mass(m.area[sl], d + 1, d)
+                + 0.1 * fem.element_viscous(m.area[sl], m.grad[sl], 0.3))
+    fixed = np.zeros(len(m.points) * d, bool)
+    fixed[0::d] = m.points[:, 0] < 1e-12                # u at x = 0
+    fixed[1::d] = m.points[:, 1] < 1e-12                # v at y = 0 (both at the corner)
+    A = fem.assemble(m, vel, d, d, fixed, fixed)
+    S = fem.assemble(m, vel, d, d, fixed, fixed, symmetric=True)
+    assert S.getType().endswith("sbaij")
+    x = A.createVecRight()
+    x.setArray(np.random.default_rng(3).standard_normal(x.getLocalSize()))
+    ya, ys = A.createVecLeft(), A.createVecLeft()
+    A.mult(x, ya)
+    S.mult(x, ys)
+    assert np.abs(ya.getArray()).max() > 1e-3
+    assert np.abs(ya.getArray() - ys.getArray()).max() <= 1e-14 * np.abs(ya.getArray()).max()
+    assert np.array_equal(S.getDiagonal().getArray(), A.getDiagonal().getArray())
+    Ad = A.convert("dense").getDenseArray()
+    assert np.allclose(np.diag(Ad)[fixed], 1.0) and np.allclose(Ad[fixed][:, ~fixed], 0.0)
 
 
 def test_direct_solver_is_cholesky_with_half_the_lu_factor():
@@ -142,8 +184,7 @@ def test_direct_solver_is_cholesky_with_half_the_lu_factor():
         return fem.element_vector_mass(m.area[sl], d + 1, d) + 0.01 * fem.element_viscous(
             m.area[sl], m.grad[sl], 0.5)
     fixed = np.repeat(m.node_bnd > 0, d)
-    A, _ = fem.assemble(m, vel, d, d).eliminate(fixed, fixed, lift=False)
-    A = A.petsc(MPI.COMM_SELF)
+    A = fem.assemble(m, vel, d, d, fixed, fixed)
     assert A.isSymmetric(1e-14 * A.norm(PETSc.NormType.INFINITY))
     b = A.createVecLeft()
     b.setArray(np.where(fixed, 0.0, np.sin(np.arange(len(fixed)))))
@@ -167,7 +208,7 @@ def test_direct_solver_is_cholesky_with_half_the_lu_factor():
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_symmetric_block_storage_equals_aij(dim, tmp_path):
-    """Assembled.petsc(symmetric=True) (SBAIJ, d x d blocks on and above the diagonal) gives the
+    """fem.assemble(symmetric=True) (SBAIJ, d x d blocks on and above the diagonal) gives the
     AIJ matrix's products and diagonal, with Dirichlet dofs eliminated, in fewer stored entries."""
     if dim == 2:
         gm = square_mesh(8)
@@ -179,12 +220,14 @@ def test_symmetric_block_storage_equals_aij(dim, tmp_path):
     d, vol, grad = m.dim, m.area, m.grad
     fixed = np.zeros(len(m.points) * d, dtype=bool)
     fixed[d * np.flatnonzero(m.node_bnd != 0)[::2, None] + np.arange(d)] = True
-    Av, _ = fem.assemble(m, lambda sl: 1.3 * fem.element_vector_mass(vol[sl], d + 1, d)
-                         + 0.05 * fem.element_viscous(vol[sl], grad[sl], 0.37), d, d).eliminate(
-                             fixed, fixed, lift=False)
+
+    def vel(sl):
+        return (1.3 * fem.element_vector_mass(vol[sl], d + 1, d)
+                + 0.05 * fem.element_viscous(vol[sl], grad[sl], 0.37))
     # (one rank: node_range[0] = 0; the per-rank offset of the upper-triangle choice is
     # covered by test_mpi3d, whose 3D runs solve this system by CG on 1, 2 and 3 ranks)
-    A, S = Av.petsc(MPI.COMM_SELF), Av.petsc(MPI.COMM_SELF, symmetric=True)
+    A = fem.assemble(m, vel, d, d, fixed, fixed)
+    S = fem.assemble(m, vel, d, d, fixed, fixed, symmetric=True)
     assert S.getType() == "seqsbaij" and S.getBlockSize() == d
     # (0.62 and 0.68 of the entries on these small, boundary-heavy meshes; 0.55 on the 267k
     # tetrahedra of cases/dfg_3d1z.toml)

@@ -239,12 +239,12 @@ def test_3d_pressure_system_above_the_threshold_is_cg_gamg_and_agrees_with_chole
         le = fem.element_laplace(m.area[sl], m.grad[sl])
         return 0.05 * le + 0.01 * le
     fixed = m.points[:, 0] > 1 - 1e-12                      # p = 0 at x = 1
-    A, _ = fem.assemble(m, pres, 1, 1).eliminate(fixed, fixed)
+    A = fem.assemble(m, pres, 1, 1, fixed, fixed)
     b = PETSc.Vec().createWithArray(np.where(fixed, 0.0, m.points[:, 1] - 0.1), comm=MPI.COMM_SELF)
     x = {}
     for limit in (10 ** 9, 0):
         monkeypatch.setitem(fem.DIRECT_MAX_ROWS["p_"], 3, limit)
-        ksp = fem.constant_solver(MPI.COMM_SELF, A.petsc(MPI.COMM_SELF), "p_", 3)
+        ksp = fem.constant_solver(MPI.COMM_SELF, A, "p_", 3)
         kind = (ksp.getType(), ksp.getPC().getType())
         x[kind] = b.duplicate()
         ksp.solve(b, x[kind])
