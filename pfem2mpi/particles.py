@@ -99,7 +99,7 @@ class Particles:
                 a = self._buf[k]
                 _move_runs(a.reshape(-1), int(np.prod(a.shape[1:])), runs)
             self._set_views(m)
-        else:       # gathered field by field: one field's scratch copy at a time
+        else:       # gathered column by column: one column's scratch copy at a time
             old, n = len(self), len(mask)
             order = mask.astype(np.int64, copy=False)
             if n and (order.min() < 0 or order.max() >= old):
@@ -108,14 +108,22 @@ class Particles:
                 a = self._buf[k]
                 w = int(np.prod(a.shape[1:]))
                 src = a[:old].reshape(old, w)
-                out = np.empty((n, w), dtype=a.dtype)
-                _gather(src, order, out)
                 if n <= len(a):
-                    a[:n] = out.reshape(a[:n].shape)
+                    dst = a[:n].reshape(n, w)
+                    for j in range(w):
+                        out = np.empty(n, dtype=a.dtype)
+                        _gather_column(src, j, order, out)
+                        dst[:, j] = out
+                        del out
                 else:
-                    self._buf[k] = out.reshape(self._shape(k, n))
+                    self._buf[k] = np.empty(self._shape(k, n), dtype=a.dtype)
+                    for j in range(w):
+                        out = np.empty(n, dtype=a.dtype)
+                        _gather_column(src, j, order, out)
+                        self._buf[k].reshape(n, w)[:, j] = out
+                        del out
                 setattr(self, k, self._buf[k][:n])     # (the old buffer goes now)
-                del out, src, a     # before the next field's scratch: one field's at a time
+                del src, a
 
     def extend(self, other):
         self._sync()
@@ -156,12 +164,10 @@ class Particles:
 
 
 @njit(cache=True)
-def _gather(a, order, out):
-    """out[i] = a[order[i]] (rows of 2D arrays)."""
+def _gather_column(a, j, order, out):
+    """out[i] = a[order[i], j]."""
     for i in range(len(order)):
-        r = order[i]
-        for j in range(a.shape[1]):
-            out[i, j] = a[r, j]
+        out[i] = a[order[i], j]
 
 
 @njit(cache=True)
@@ -857,13 +863,31 @@ def n_pattern(d):
     return len(PATTERNS[d])
 
 
+# sub-elements seeded per block: the seeding's index and coordinate arrays (about 130 bytes a
+# new particle) live for one block at a time (DFG 3D-1Z's initial 1M particles a rank: a
+# transient of 190 MB above the set's 75 MB before)
+SEED_CHUNK = 16_384
+
+
 def seed(mesh, counts_needed, step, first_pattern, V):
     """New particles: counts_needed (n_own_cells, d + 1) per owned sub-element, pattern points
-    first_pattern[c, s], first_pattern + 1, ...; velocity interpolated from the nodal field V."""
+    first_pattern[c, s], first_pattern + 1, ...; velocity interpolated from the nodal field V.
+    Made block by block of SEED_CHUNK sub-elements into buffers sized once (with reserve's room
+    to grow)."""
     d = mesh.points.shape[1]
-    pat = PATTERNS[d]
     c, s = np.nonzero(counts_needed)
     n = counts_needed[c, s]
+    out = Particles(0, dim=d)
+    out.reserve(int(n.sum()))
+    for lo in range(0, len(c), SEED_CHUNK):
+        hi = min(lo + SEED_CHUNK, len(c))
+        out.extend(_seed_block(mesh, c[lo:hi], s[lo:hi], n[lo:hi], step, first_pattern, V, d))
+    return out
+
+
+def _seed_block(mesh, c, s, n, step, first_pattern, V, d):
+    """The particles of the sub-elements (c, s), n each (seed)."""
+    pat = PATTERNS[d]
     c, s = np.repeat(c, n), np.repeat(s, n)
     start = np.repeat(np.cumsum(n) - n, n)
     j = first_pattern[c, s] + np.arange(len(c)) - start

@@ -508,6 +508,7 @@ class Solver:
                 self.counters.overruns += over
 
             self.migrator.run(parts, integrate)
+            forms = None        # (27 MB on DFG 3D-1Z: gone before the compaction and the sort)
             out = parts.status == P.OUTFLOW
             s.outflow += self.comm.allreduce(int(out.sum()), op=MPI.SUM)
             gone = out | (parts.status == P.GONE)
