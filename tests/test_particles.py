@@ -565,7 +565,8 @@ def test_migration_wait_is_the_slowest_ranks_integration_time_minus_ones_own(mon
 
 def test_state_snapshot_reuses_its_buffers_and_restores():
     """State.snapshot(into=previous) copies into the previous snapshot's buffers (no new
-    allocation while they are large enough); restore brings back exactly the copied state."""
+    allocation while they are large enough); restore brings back exactly the copied state, in
+    the fields a checkpoint writes (the per-step ones, nsub, dts and status, are not kept)."""
     from types import SimpleNamespace
     from pfem2mpi.solver import State
     rng = np.random.default_rng(3)
@@ -581,15 +582,18 @@ def test_state_snapshot_reuses_its_buffers_and_restores():
     s.V.a[:] *= 2.0
     s.step, s.t = 4, 0.6
     second = s.snapshot(first)
-    assert all(second["buf"][k] is first["buf"][k] for k in P.FIELDS)     # the same buffers
+    assert set(first["buf"]) == {"V", "p", "x", "v", "pid", "cell"}
+    assert all(second["buf"][k] is first["buf"][k] for k in first["buf"])  # the same buffers
     assert len(second["parts"]["x"]) == 40 and second["parts"]["x"].base is first["buf"]["x"]
     x4, v4, V4 = s.parts.x.copy(), s.parts.v.copy(), s.V.a.copy()
+    pid4, cell4 = s.parts.pid.copy(), s.parts.cell.copy()
     s.parts.x[:] = -1.0
     s.V.a[:] = 0.0
     s.step = 99
     s.restore(second)
     assert len(s.parts) == 40 and s.step == 4 and s.t == 0.6
     assert np.array_equal(s.parts.x, x4) and np.array_equal(s.parts.v, v4)
+    assert np.array_equal(s.parts.pid, pid4) and np.array_equal(s.parts.cell, cell4)
     assert np.array_equal(s.V.a, V4)
     # a larger set than the buffers hold gets new ones
     big = P.Particles(80, x=rng.random((80, 2)), v=rng.random((80, 2)), pid=np.arange(80),
