@@ -304,14 +304,42 @@ def boundary_map(gm, nbr, faces):
 
 
 # ---------------------------------------------------------------------------------- partition
-def cell_work(gm, case, velocity=None):
-    """Expected cost of each cell in a step, as two balance constraints (Nc, 2): the FEM stages
-    and the per-particle work (1 per cell: about the same in every cell), and the streamline
-    sub-steps of its particles, U dt / (substep_courant h).  U is the cell's speed in `velocity`
-    (nodal, (N, 2): a restart passes its checkpoint's V^n), or else the largest initial or
-    boundary speed everywhere.  The stages are separated by exchanges, so each one must be
-    balanced by itself: a single mixed weight left one rank with 35% more sub-steps and the
-    other waiting.  The uniform estimate is good on DFG 2D-2 (56% of the sub-steps predicted on
+def checkpoint_flow(path, n_nodes, n_cells, chunk=1 << 22):
+    """The nodal velocity (N, d) and the particles per mesh cell (Nc,) of a checkpoint, for
+    cell_work; (None, None) for a file that is not one of this mesh's (checkpoint.check_mesh
+    reports it).  The particle cells are counted 4M at a time."""
+    import h5py
+    try:
+        with h5py.File(path, "r") as f:
+            velocity = f["nodes/velocity"][...]
+            cells = f["particles/cell"]
+            counts = np.zeros(n_cells, dtype=np.int64)
+            for lo in range(0, len(cells), chunk):
+                c = cells[lo:lo + chunk]
+                if len(c) and (c.min() < 0 or c.max() >= n_cells):
+                    return None, None
+                counts += np.bincount(c, minlength=n_cells)
+    except (OSError, KeyError):
+        return None, None
+    if len(velocity) != n_nodes:
+        return None, None
+    return velocity, counts
+
+
+def cell_work(gm, case, velocity=None, counts=None):
+    """Expected cost of each cell in a step, as balance constraints: without `counts`, two
+    (Nc, 2): the FEM stages and the per-particle work (1 per cell: about the same in every
+    cell), and the streamline sub-steps of its particles, U dt / (substep_courant h); with the
+    particles per cell `counts` (a restart's checkpoint), three (Nc, 3): the FEM stages (1),
+    the per-particle stages (counts) and the sub-steps (counts U dt / (substep_courant h)).
+    U is the cell's speed in `velocity` (nodal, (N, d): a restart passes its checkpoint's V^n),
+    or else the largest initial or boundary speed everywhere.  The stages are separated by
+    exchanges, so each one must be balanced by itself: a single mixed weight left one rank with
+    35% more sub-steps and the other waiting.  The particles per cell are far from uniform in a
+    developed flow: DFG 2D-2 on 72k triangles at t = 10, partitioned on [1, sub-steps], gave
+    one rank 4% more cells, 13% more particles and 6.5% more sub-steps (6.4% measured); on
+    [1, counts, counts x sub-steps] within 4.6% of each other in all three (README: Migration
+    waiting, measured).  The uniform estimate is good on DFG 2D-2 (56% of the sub-steps predicted on
     the cylinder's rank, 57% measured); on the Re 1000 case both estimates predict a balance
     and 54% are measured on the downstream rank (particles that cross the cut finish their
     sub-steps there), and the velocity-weighted partition is within 0.01% of the uniform one.
@@ -333,7 +361,11 @@ def cell_work(gm, case, velocity=None):
         U = max(speeds) or case["forces"]["reference_velocity"]
     nsub = np.clip(np.ceil(U * case["time"]["dt"] / (pc["substep_courant"] * h)), 1,
                    pc["max_substeps"])
-    return np.stack([np.ones(len(h)), nsub], axis=1).astype(np.int64)
+    if counts is None:
+        return np.stack([np.ones(len(h)), nsub], axis=1).astype(np.int64)
+    counts = np.asarray(counts, dtype=np.int64)
+    return np.stack([np.ones(len(h), dtype=np.int64), counts, counts * nsub.astype(np.int64)],
+                    axis=1)
 
 
 def metis_partition(cells, n_nodes, nparts, weights=None):
@@ -563,16 +595,11 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
         check_names(gm.names, case, path)
         from .config import check_dimension
         check_dimension(case, gm.dim, repr(path))
-        velocity = None
+        velocity = counts = None
         if velocity_from is not None and comm.size > 1:
-            import h5py
-            try:
-                with h5py.File(velocity_from, "r") as f:
-                    velocity = f["nodes/velocity"][...]
-            except (OSError, KeyError):
-                velocity = None     # checkpoint.check_mesh reports a foreign or broken file
+            velocity, counts = checkpoint_flow(velocity_from, len(gm.points), len(gm.cells))
         part = metis_partition(gm.cells, len(gm.points), comm.size,
-                               cell_work(gm, case, velocity))
+                               cell_work(gm, case, velocity, counts))
         return gm, part, split(gm, comm.size, part)
 
     gm, part, parts = on_root(comm, build) or (None, None, None)

@@ -163,6 +163,42 @@ def test_cell_work_follows_a_given_velocity(dfg_gm):
     assert uniform[left, 1].sum() > w[left, 1].sum()
 
 
+def test_cell_work_with_particle_counts_weights_the_particle_stages(dfg_gm):
+    """A restart's particles per cell (counts) give three constraints: 1 per cell (the FEM
+    stages), the count (the per-particle stages) and count x sub-steps (the streamlines)."""
+    from pfem2mpi.config import load_case
+    from pfem2mpi.mesh import cell_work
+    gm = dfg_gm
+    case = load_case(os.path.join(ROOT, "cases", "dfg_2d2.toml"), ["time.dt=0.05"])
+    V = np.zeros((len(gm.points), 2))
+    V[:, 0] = np.where(gm.points[:, 0] > 1.1, 1.5, 0.0)
+    counts = np.arange(len(gm.cells)) % 7
+    w = cell_work(gm, case, V, counts)
+    two = cell_work(gm, case, V)
+    assert w.shape == (len(gm.cells), 3)
+    assert np.all(w[:, 0] == 1) and np.array_equal(w[:, 1], counts)
+    assert np.array_equal(w[:, 2], counts * two[:, 1])
+    assert w[w[:, 1] == 0, 2].sum() == 0
+    assert np.any((counts > 0) & (two[:, 1] > 1))     # the product is not just the counts
+
+
+def test_checkpoint_flow_counts_the_particles_per_cell(tmp_path):
+    """checkpoint_flow: the nodal velocity and a bincount of the particles' mesh cells, read in
+    blocks; a file of another mesh (a cell beyond it, a node count that differs) gives nothing."""
+    import h5py
+    from pfem2mpi.mesh import checkpoint_flow
+    path = tmp_path / "c.h5"
+    V = np.arange(12.0).reshape(6, 2)
+    with h5py.File(path, "w") as f:
+        f["nodes/velocity"] = V
+        f["particles/cell"] = np.array([0, 3, 3, 1, 3, 0, 4])
+    v, counts = checkpoint_flow(path, 6, 5, chunk=3)
+    assert np.array_equal(v, V) and counts.tolist() == [2, 1, 0, 3, 1]
+    assert checkpoint_flow(path, 6, 4) == (None, None)       # cell 4 is not in a 4-cell mesh
+    assert checkpoint_flow(path, 7, 5) == (None, None)
+    assert checkpoint_flow(tmp_path / "missing.h5", 6, 5) == (None, None)
+
+
 GEO = """Point(1) = {0,0,0,SIZE}; Point(2) = {1,0,0,SIZE}; Point(3) = {1,1,0,SIZE};
 Point(4) = {0,1,0,SIZE}; Line(1) = {1,2}; Line(2) = {2,3}; Line(3) = {3,4}; Line(4) = {4,1};
 Curve Loop(1) = {1,2,3,4}; Plane Surface(1) = {1};
