@@ -39,20 +39,28 @@ def cell_vorticity(grad, Vc):
     return np.cross(grad, Vc).sum(axis=1)
 
 
-def nodal_vorticity(mesh, V):
+# cells per block of nodal_vorticity: its (cells, d + 1, d) gathers were the largest transient of
+# a 3D run's final output (DFG 3D-1Z: +18 MB a rank above the step's peak; blocks: +2)
+VORTICITY_CHUNK = 16_384
+
+
+def nodal_vorticity(mesh, V, chunk=VORTICITY_CHUNK):
     """Vorticity per node (n,) in 2D, (n, 3) in 3D: the volume-weighted mean of the cell values
-    around it."""
+    around it (summed block by block of `chunk` owned cells, in cell order)."""
     nco = mesh.n_own_cells
-    w = cell_vorticity(mesh.grad[:nco], V[mesh.cells[:nco]])
-    nw, nv = w.shape[1], mesh.cells.shape[1]
+    nw, nv = (1 if mesh.dim == 2 else 3), mesh.cells.shape[1]
     acc = ghost_vec(mesh.comm, mesh.n_own_nodes, mesh.n_nodes,
                     mesh.ghost_nodes.astype(PETSc.IntType), nw + 1)
     with acc.localForm() as lf:
         a = lf.getArray().reshape(-1, nw + 1)
         a[:] = 0.0
-        for k in range(nw):
-            np.add.at(a[:, k], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco] * w[:, k], nv))
-        np.add.at(a[:, nw], mesh.cells[:nco].ravel(), np.repeat(mesh.area[:nco], nv))
+        for lo in range(0, nco, chunk):
+            sl = slice(lo, min(lo + chunk, nco))
+            w = cell_vorticity(mesh.grad[sl], V[mesh.cells[sl]])
+            idx = mesh.cells[sl].ravel()
+            for k in range(nw):
+                np.add.at(a[:, k], idx, np.repeat(mesh.area[sl] * w[:, k], nv))
+            np.add.at(a[:, nw], idx, np.repeat(mesh.area[sl], nv))
     sum_ghosts(acc)
     with acc.localForm() as lf:
         a = lf.getArray().reshape(-1, nw + 1)

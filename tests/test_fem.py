@@ -242,3 +242,25 @@ def test_symmetric_block_storage_equals_aij(dim, tmp_path):
     assert np.array_equal(S.getDiagonal().getArray(), A.getDiagonal().getArray())
     A.destroy()
     S.destroy()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_nodal_vorticity_of_a_rigid_rotation_in_blocks(dim, tmp_path):
+    """xdmf.nodal_vorticity: V = omega x x (a rigid rotation about z) has the vorticity
+    2 omega at every node; summed in blocks of 5 cells it is the same to the last bit."""
+    from pfem2mpi import xdmf
+    if dim == 2:
+        gm = square_mesh(6)
+    else:
+        from pfem2mpi.mesh import read_gmsh
+        from test_tet import _box_mesh
+        gm = read_gmsh(_box_mesh(tmp_path / "b.msh", size=0.25))
+    m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+    x = m.points
+    V = np.zeros((len(x), dim))
+    V[:, 0], V[:, 1] = -0.7 * x[:, 1], 0.7 * x[:, 0]
+    w = xdmf.nodal_vorticity(m, V)
+    want = 1.4 if dim == 2 else np.array([0.0, 0.0, 1.4])
+    assert np.abs(w - want).max() < 1e-12
+    assert len(m.cells) > 10
+    assert np.array_equal(xdmf.nodal_vorticity(m, V, chunk=5), w)
