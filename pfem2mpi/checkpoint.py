@@ -131,7 +131,7 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
         w.block("nodes/acceleration_prev", lo, nodes["Ap"])
         if hook:
             hook("nodes")
-        for k in ("x", "v", "pid", "cell"):
+        for k in P.CHECKPOINT_FIELDS:
             w.block(f"particles/{k}", plo, prt[k])
         names = comm.bcast(sorted(logs) if comm.rank == 0 else None, root=0)
         for name in names:

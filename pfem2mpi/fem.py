@@ -85,11 +85,6 @@ def stabilisation_tau(h, nu, dt):
 
 
 # ---------------------------------------------------------------------------------- assembly
-def local_dofs(cells, bs):
-    """(ncells, (d + 1) bs) local dof indices of each cell."""
-    return (cells[:, :, None] * bs + np.arange(bs)).reshape(len(cells), -1)
-
-
 # Cells per block of element matrices: only one block's element values are alive at a time (the
 # 3D viscous system has 144 values per tetrahedron, about 23 tetrahedra per node).
 ASSEMBLY_CHUNK = 4096
@@ -105,49 +100,83 @@ def assemble(mesh, element, rbs, cbs, fixed_rows=None, fixed_cols=None, lift=Fal
     the assembly's, about 190 MB a rank above its result on DFG 3D-1Z).
 
     Dirichlet conditions (boolean masks over local row / column dofs; None: none fixed): the
-    fixed rows and columns are left out and the fixed own rows get 1 on their diagonal, so
-    that A x = b - L x_fixed; with lift=True also L, the free rows and fixed columns, and
-    (A, L) is returned.  symmetric=True stores a square operator as SBAIJ, its d x d blocks
-    (the node's components) on and above the diagonal: the viscous system of 3D, 135 stored
-    entries per node in AIJ, keeps 2.6 times fewer bytes and multiplies as fast (README,
-    Performance: memory)."""
+    fixed rows and columns are left out and, for a square operator, the fixed own rows get 1 on
+    their diagonal, so that A x = b - L x_fixed; with lift=True also L, the free rows and fixed
+    columns, and (A, L) is returned.  symmetric=True stores a square operator as SBAIJ, its
+    d x d blocks (the node's components) on and above the diagonal: the viscous system of 3D,
+    135 stored entries per node in AIJ, keeps 2.6 times fewer bytes and multiplies as fast
+    (README, Performance: memory)."""
     nl = len(mesh.points)
-    frow = np.zeros(nl * rbs, bool) if fixed_rows is None else np.asarray(fixed_rows, bool)
-    fcol = np.zeros(nl * cbs, bool) if fixed_cols is None else np.asarray(fixed_cols, bool)
-    n_own = mesh.n_own_nodes
-    cells, gid = mesh.cells, mesh.node_gid.astype(np.int64)
-    gptr, gnbr = node_graph(cells, n_own, gid)
-    size = ((n_own * rbs, mesh.n_nodes * rbs), (n_own * cbs, mesh.n_nodes * cbs))
+    frow = _mask(fixed_rows, nl * rbs, "fixed_rows")
+    fcol = _mask(fixed_cols, nl * cbs, "fixed_cols")
+    if rbs != cbs and fixed_rows is not None and frow.any():
+        raise ValueError("assemble: fixed rows of a rectangular operator (no diagonal to keep)")
+    if symmetric and (rbs != cbs or lift or not np.array_equal(frow, fcol)):
+        raise ValueError("assemble: symmetric storage needs a square operator, the same row and "
+                         "column masks and no lift")
+    gid = mesh.node_gid.astype(np.int64, copy=False)
+    gptr, gnbr = node_graph(mesh.cells, mesh.n_own_nodes, gid)
+    size = ((mesh.n_own_nodes * rbs, mesh.n_nodes * rbs), (mesh.n_own_nodes * cbs, mesh.n_nodes * cbs))
+
+    def blocks():                       # the element matrices, chunk by chunk
+        for lo in range(0, len(mesh.cells), chunk):
+            sl = slice(lo, min(lo + chunk, len(mesh.cells)))
+            emat = np.ascontiguousarray(element(sl), dtype=np.float64)
+            n = mesh.cells.shape[1]
+            if emat.shape != (sl.stop - lo, n * rbs, n * cbs):
+                raise ValueError(f"assemble: element matrices {emat.shape}, expected "
+                                 f"{(sl.stop - lo, n * rbs, n * cbs)}")
+            yield mesh.cells[sl], emat
     if symmetric:
-        assert rbs == cbs and not lift
-        bs = rbs
-        ptr, idx = _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol)
-        data = np.zeros((len(idx), bs, bs))
-        for lo in range(0, len(cells), chunk):
-            sl = slice(lo, min(lo + chunk, len(cells)))
-            _add_blocks(cells[sl], element(sl), n_own, bs, gid, frow, fcol, ptr, idx, data)
-        _unit_diagonal_blocks(n_own, bs, gid, frow, ptr, idx, data)
-        A = PETSc.Mat().createSBAIJ(size=size, bsize=bs, comm=mesh.comm, csr=(
-            ptr.astype(PETSc.IntType), idx.astype(PETSc.IntType), data.reshape(-1)))
-        A.assemble()
-        return A
+        return _assemble_sbaij(mesh, blocks(), rbs, gid, gptr, gnbr, frow, size)
+    return _assemble_aij(mesh, blocks(), rbs, cbs, gid, gptr, gnbr, frow, fcol, size, lift)
+
+
+def _mask(mask, n, name):
+    if mask is None:
+        return np.zeros(n, dtype=bool)
+    mask = np.ascontiguousarray(mask, dtype=bool)
+    if mask.shape != (n,):
+        raise ValueError(f"assemble: {name} of shape {mask.shape}, expected ({n},)")
+    return mask
+
+
+def _aij(comm, size, ptr, idx, data):
+    M = PETSc.Mat().createAIJ(size=size, comm=comm, csr=(
+        ptr.astype(PETSc.IntType, copy=False), idx.astype(PETSc.IntType, copy=False), data))
+    M.assemble()
+    return M
+
+
+def _assemble_aij(mesh, blocks, rbs, cbs, gid, gptr, gnbr, frow, fcol, size, lift):
+    n_own = mesh.n_own_nodes
     ptr, idx = _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, False)
-    lptr, lidx = _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, True) if lift \
-        else (np.zeros(1, np.int64), np.zeros(0, np.int64))
+    if lift:
+        lptr, lidx = _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, True)
+    else:
+        lptr, lidx = np.zeros(1, PETSc.IntType), np.zeros(0, PETSc.IntType)
     data, ldata = np.zeros(len(idx)), np.zeros(len(lidx))
-    for lo in range(0, len(cells), chunk):
-        sl = slice(lo, min(lo + chunk, len(cells)))
-        _add_points(cells[sl], element(sl), n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data,
-                    lift, lptr, lidx, ldata)
+    for cells, emat in blocks:
+        _add_points(cells, emat, n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data, lift, lptr,
+                    lidx, ldata)
     if rbs == cbs:
         _unit_diagonal(n_own, rbs, gid, frow, ptr, idx, data)
-    mats = []
-    for p, i, v in ((ptr, idx, data), (lptr, lidx, ldata))[:1 + bool(lift)]:
-        M = PETSc.Mat().createAIJ(size=size, comm=mesh.comm, csr=(
-            p.astype(PETSc.IntType), i.astype(PETSc.IntType), v))
-        M.assemble()
-        mats.append(M)
-    return (mats[0], mats[1]) if lift else mats[0]
+    A = _aij(mesh.comm, size, ptr, idx, data)
+    return (A, _aij(mesh.comm, size, lptr, lidx, ldata)) if lift else A
+
+
+def _assemble_sbaij(mesh, blocks, bs, gid, gptr, gnbr, fixed, size):
+    n_own = mesh.n_own_nodes
+    ptr, idx = _block_pattern(gptr, gnbr, gid, n_own, bs, fixed, fixed)
+    data = np.zeros((len(idx), bs, bs))
+    for cells, emat in blocks:
+        _add_blocks(cells, emat, n_own, bs, gid, fixed, fixed, ptr, idx, data)
+    _unit_diagonal_blocks(n_own, bs, gid, fixed, ptr, idx, data)
+    A = PETSc.Mat().createSBAIJ(size=size, bsize=bs, comm=mesh.comm,
+                                csr=(ptr.astype(PETSc.IntType, copy=False),
+                                     idx.astype(PETSc.IntType, copy=False), data.reshape(-1)))
+    A.assemble()
+    return A
 
 
 def node_graph(cells, n_own, gid):
@@ -216,17 +245,17 @@ def _node_rows(cells, inc_ptr, inc, gid, ptr, nbr, write):
 
 @njit(cache=True)
 def _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, lift):
-    """Compressed rows of the owned dofs, columns in global dof numbers (increasing): the free
-    rows' free columns and the fixed rows' diagonal (lift=False), or the free rows' fixed
-    columns (lift=True)."""
-    ptr = np.zeros(n_own * rbs + 1, np.int64)
+    """Compressed rows of the owned dofs, columns in global dof numbers (increasing), in PETSc's
+    32-bit indices: the free rows' free columns and the fixed rows' diagonal (lift=False), or
+    the free rows' fixed columns (lift=True).  Counted in a first pass, written in a second."""
+    ptr = np.zeros(n_own * rbs + 1, np.int32)
     for write in range(2):
         if write:
             for r in range(n_own * rbs):
                 ptr[r + 1] += ptr[r]
-            idx = np.empty(ptr[-1], np.int64)
+            idx = np.empty(ptr[-1], np.int32)
         else:
-            idx = np.empty(0, np.int64)
+            idx = np.empty(0, np.int32)
         for i in range(n_own):
             for a in range(rbs):
                 r = i * rbs + a
@@ -251,19 +280,26 @@ def _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, lift):
 
 @njit(cache=True)
 def _find(idx, lo, hi, col):
-    """Position of col in the increasing idx[lo:hi] (it is there)."""
+    """Position of col in the increasing idx[lo:hi]; an error if it is not there (the pattern
+    and the adding kernels must agree)."""
+    if hi <= lo:
+        raise IndexError("assemble: an entry outside the pattern (empty row)")
     while hi - lo > 1:
         mid = (lo + hi) // 2
         if idx[mid] > col:
             hi = mid
         else:
             lo = mid
+    if idx[lo] != col:
+        raise IndexError("assemble: an entry outside the pattern")
     return lo
 
 
 @njit(cache=True)
 def _add_points(cells, emat, n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data, lift, lptr, lidx,
                 ldata):
+    """Add the element matrices emat of `cells` into the values of the free rows: the free
+    columns into data (pattern ptr, idx), the fixed ones into ldata (the lift) if lift."""
     n = cells.shape[1]
     for c in range(cells.shape[0]):
         for vi in range(n):
@@ -287,6 +323,7 @@ def _add_points(cells, emat, n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data, l
 
 @njit(cache=True)
 def _unit_diagonal(n_own, bs, gid, frow, ptr, idx, data):
+    """1 on the diagonal of the fixed own rows."""
     for r in range(n_own * bs):
         if frow[r]:
             data[_find(idx, ptr[r], ptr[r + 1], gid[r // bs] * bs + r % bs)] = 1.0
@@ -297,14 +334,14 @@ def _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol):
     """Compressed block rows of the owned nodes, block columns (global node numbers,
     increasing) on and above the diagonal: the diagonal block and every block with a free row
     and a free column."""
-    ptr = np.zeros(n_own + 1, np.int64)
+    ptr = np.zeros(n_own + 1, np.int32)
     for write in range(2):
         if write:
             for i in range(n_own):
                 ptr[i + 1] += ptr[i]
-            idx = np.empty(ptr[-1], np.int64)
+            idx = np.empty(ptr[-1], np.int32)
         else:
-            idx = np.empty(0, np.int64)
+            idx = np.empty(0, np.int32)
         for i in range(n_own):
             m = 0
             for q in range(gptr[i], gptr[i + 1]):
@@ -327,6 +364,8 @@ def _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol):
 
 @njit(cache=True)
 def _add_blocks(cells, emat, n_own, bs, gid, frow, fcol, ptr, idx, data):
+    """Add the element matrices emat of `cells` into the upper blocks (data (blocks, bs, bs)),
+    leaving the fixed rows and columns at zero."""
     n = cells.shape[1]
     for c in range(cells.shape[0]):
         for vi in range(n):
@@ -350,6 +389,7 @@ def _add_blocks(cells, emat, n_own, bs, gid, frow, fcol, ptr, idx, data):
 
 @njit(cache=True)
 def _unit_diagonal_blocks(n_own, bs, gid, frow, ptr, idx, data):
+    """1 on the diagonal of the fixed dofs of the owned nodes' diagonal blocks."""
     for i in range(n_own):
         pos = _find(idx, ptr[i], ptr[i + 1], gid[i])
         for a in range(bs):

@@ -313,15 +313,15 @@ def checkpoint_flow(path, n_nodes, n_cells, chunk=1 << 22):
         with h5py.File(path, "r") as f:
             velocity = f["nodes/velocity"][...]
             cells = f["particles/cell"]
+            if len(velocity) != n_nodes or not np.issubdtype(cells.dtype, np.integer):
+                return None, None
             counts = np.zeros(n_cells, dtype=np.int64)
             for lo in range(0, len(cells), chunk):
                 c = cells[lo:lo + chunk]
                 if len(c) and (c.min() < 0 or c.max() >= n_cells):
                     return None, None
                 counts += np.bincount(c, minlength=n_cells)
-    except (OSError, KeyError):
-        return None, None
-    if len(velocity) != n_nodes:
+    except (OSError, KeyError, ValueError):
         return None, None
     return velocity, counts
 
@@ -383,7 +383,11 @@ def metis_partition(cells, n_nodes, nparts, weights=None):
     xadj = np.concatenate([[0], np.cumsum(ok.sum(axis=1))]).astype(np.int32)
     adjncy = np.ascontiguousarray(nbr[ok], dtype=np.int32)
     w = np.ones((len(cells), 1)) if weights is None else np.asarray(weights).reshape(len(cells), -1)
-    vwgt = np.ascontiguousarray(np.maximum(w, 1), dtype=np.int32)
+    w = np.maximum(w, 1).astype(np.int64)
+    # METIS sums each constraint in 32 bits: scale a column whose sum would pass 2^30 (particles x
+    # sub-steps on a 5M-cell mesh can reach 3e9)
+    scale = np.maximum(-(-w.sum(axis=0) // 2 ** 30), 1)
+    vwgt = np.ascontiguousarray(np.maximum(-(-w // scale), 1), dtype=np.int32)
     ncon = vwgt.shape[1]
     opts = np.zeros(40, dtype=np.int32)
     lib.METIS_SetDefaultOptions(opts.ctypes.data_as(P))

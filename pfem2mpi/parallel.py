@@ -169,7 +169,7 @@ def peak_rss_mb():
 def release_freed_memory():
     """Hand the heap's freed pages back to the system (glibc malloc_trim; nothing elsewhere).
     Freed memory is otherwise kept by the process, and what the set-up frees (the serial read's
-    checks on rank 0, the DMPlex, the assembly's triplets) is not reused by the run's large
+    checks on rank 0, the DMPlex, the factorisations' work) is not reused by the run's large
     arrays, which numpy maps separately: on DFG 3D-1Z (267k tetrahedra, 2 ranks) the resident
     size after the mesh was 619 / 360 MB per rank, 268 / 220 MB after the trim.  (It lowers the
     resident size, not the peak already reached.)"""

@@ -44,6 +44,9 @@ VEC = -1   # FIELDS width of the (n, d) fields
 FIELDS = {"x": (np.float64, VEC), "v": (np.float64, VEC), "pid": (np.int64, 0),
           "cell": (np.int32, 0), "nsub": (np.int32, 0), "dts": (np.float64, 0),
           "status": (np.int8, 0)}
+# the fields a checkpoint stores (checkpoint.write; the cell as its mesh id): nsub, dts and status
+# are set again by every step.  The last good step's copy (State.snapshot) keeps the same.
+CHECKPOINT_FIELDS = ("x", "v", "pid", "cell")
 
 
 class Particles:
@@ -108,22 +111,15 @@ class Particles:
                 a = self._buf[k]
                 w = int(np.prod(a.shape[1:]))
                 src = a[:old].reshape(old, w)
-                if n <= len(a):
-                    dst = a[:n].reshape(n, w)
-                    for j in range(w):
-                        out = np.empty(n, dtype=a.dtype)
-                        _gather_column(src, j, order, out)
-                        dst[:, j] = out
-                        del out
-                else:
+                if n > len(a):          # a longer set than the buffer holds: a new buffer
                     self._buf[k] = np.empty(self._shape(k, n), dtype=a.dtype)
-                    for j in range(w):
-                        out = np.empty(n, dtype=a.dtype)
-                        _gather_column(src, j, order, out)
-                        self._buf[k].reshape(n, w)[:, j] = out
-                        del out
+                dst = self._buf[k][:n].reshape(n, w)
+                out = np.empty(n, dtype=a.dtype)    # one contiguous scratch column
+                for j in range(w):
+                    _gather_column(src, j, order, out)
+                    dst[:, j] = out
                 setattr(self, k, self._buf[k][:n])     # (the old buffer goes now)
-                del src, a
+                del src, a, dst, out
 
     def extend(self, other):
         self._sync()

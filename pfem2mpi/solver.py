@@ -224,13 +224,10 @@ class State:
     outflow: int = 0
     deleted: int = 0
 
-    # the particle fields the last good state keeps: those a checkpoint writes (checkpoint.write);
-    # nsub, dts and status are set again by every step (60 of 73 bytes a particle in 3D)
-    SNAPSHOT_FIELDS = ("x", "v", "pid", "cell")
-
     def snapshot(self, into=None):
         """Copies of everything a step changes that a checkpoint of the state before it needs
-        (run.blown_up saves the last good step).  `into`: the previous snapshot, whose buffers
+        (run.blown_up saves the last good step; restore leaves nsub, dts and status at zero,
+        which only that save follows).  `into`: the previous snapshot, whose buffers
         are reused while they are large enough, so that the copy made before every step
         allocates nothing (the copy costs about 2% of a 2D step: DFG 2D-2, 17.5 against 17.1 s
         without it)."""
@@ -246,7 +243,8 @@ class State:
             return b[:len(a)]
         return dict(V=copy("V", self.V.a), p=copy("p", self.p.a),
                     V_prev=copy("V_prev", self.V_prev), A_prev=copy("A_prev", self.A_prev),
-                    parts={k: copy(k, getattr(self.parts, k)) for k in self.SNAPSHOT_FIELDS},
+                    # the particle fields a checkpoint writes (60 of 73 bytes a particle in 3D)
+                    parts={k: copy(k, getattr(self.parts, k)) for k in P.CHECKPOINT_FIELDS},
                     scalars=(self.t, self.step, self.seeded, self.outflow, self.deleted), buf=buf)
 
     def restore(self, snap):

@@ -1,4 +1,5 @@
 """Element matrices against hand-computed values, and properties of the assembled operators."""
+import os
 import numpy as np
 import pytest
 from mpi4py import MPI
@@ -264,3 +265,104 @@ def test_nodal_vorticity_of_a_rigid_rotation_in_blocks(dim, tmp_path):
     assert np.abs(w - want).max() < 1e-12
     assert len(m.cells) > 10
     assert np.array_equal(xdmf.nodal_vorticity(m, V, chunk=5), w)
+
+
+ASSEMBLY_ACROSS_RANKS = '''
+import sys
+import numpy as np
+from mpi4py import MPI
+sys.path.insert(0, sys.argv[1])
+from pfem2mpi import fem
+from pfem2mpi.mesh import Mesh, geometry, split
+from test_fem import square_mesh
+
+gm = square_mesh(9)
+N = len(gm.points)
+rng = np.random.default_rng(1)
+fixed_mid = rng.random(2 * N) < 0.3          # by mesh dof (2 per node), some nodes partly fixed
+x_mid = {1: rng.standard_normal(N), 2: rng.standard_normal(2 * N)}
+
+
+def products(comm):
+    m = geometry(Mesh(comm=comm, **split(gm, comm.size)[comm.rank]))
+    own = m.n_own_nodes
+    vfix = fixed_mid.reshape(N, 2)[m.node_mid].ravel()
+    pfix = np.ascontiguousarray(vfix[::2])
+
+    def vel(sl):
+        return (2.0 * fem.element_vector_mass(m.area[sl], 3, 2)
+                + 0.1 * fem.element_viscous(m.area[sl], m.grad[sl], 0.3))
+
+    def lap(sl):
+        return fem.element_laplace(m.area[sl], m.grad[sl])
+
+    def grad(sl):
+        return fem.element_gradient(m.area[sl], m.grad[sl])
+    P, L = fem.assemble(m, lap, 1, 1, pfix, pfix, lift=True, chunk=11)
+    mats = {"A": (fem.assemble(m, vel, 2, 2, vfix, vfix, chunk=11), 2, 2),
+            "S": (fem.assemble(m, vel, 2, 2, vfix, vfix, symmetric=True, chunk=11), 2, 2),
+            "P": (P, 1, 1), "L": (L, 1, 1), "G": (fem.assemble(m, grad, 2, 1, chunk=11), 2, 1)}
+    out = {}
+    for name, (M, rbs, cbs) in mats.items():
+        x, y = M.createVecRight(), M.createVecLeft()
+        x.setArray(x_mid[cbs].reshape(N, cbs)[m.node_mid[:own]].ravel())
+        M.mult(x, y)
+        got = np.zeros((N, rbs))
+        got[m.node_mid[:own]] = y.getArray().reshape(own, rbs)
+        out[name] = comm.allreduce(got)
+        M.destroy()
+    return out
+
+
+comm = MPI.COMM_WORLD
+par = products(comm)
+if comm.rank == 0:
+    ser = products(MPI.COMM_SELF)
+    for k in par:
+        print(k, float(np.abs(par[k] - ser[k]).max()), float(np.abs(ser[k]).max()))
+'''
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [2, 3])
+def test_assembly_across_ranks_equals_one_rank(tmp_path, n):
+    """fem.assemble on 2 and 3 ranks (ghost nodes, the upper blocks chosen across ranks, a
+    pressure lift, a rectangular G): the products with one vector equal the 1-rank matrices'."""
+    import re
+    from conftest import ROOT, mpirun
+    script = tmp_path / "assembly.py"
+    script.write_text(ASSEMBLY_ACROSS_RANKS)
+    r = mpirun(n, [os.path.join(ROOT, "tests")], timeout=120, script=script)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = re.findall(r"^(\w) (\S+) (\S+)$", r.stdout, re.M)
+    assert sorted(k for k, _, _ in rows) == ["A", "G", "L", "P", "S"]
+    for k, diff, scale in rows:
+        assert float(scale) > 1e-3, k
+        assert float(diff) <= 1e-13 * float(scale), (k, diff, scale)
+
+
+def test_warmup_compiles_what_the_assembly_uses(tmp_path):
+    """After _warmup.run(), the assembly of both constant systems as build_operators makes them
+    (2D AIJ, 3D SBAIJ, the pressure with its lift; contiguous and strided masks) compiles no new
+    signature of any fem kernel: no rank compiles inside the set-up."""
+    from pfem2mpi import _warmup
+    from pfem2mpi.mesh import read_gmsh
+    from test_tet import _box_mesh
+    _warmup.run(2)
+    kernels = {k: getattr(fem, k) for k in dir(fem) if hasattr(getattr(fem, k), "signatures")}
+    assert len(kernels) >= 9
+    before = {k: len(f.signatures) for k, f in kernels.items()}
+    for gm in (square_mesh(4), read_gmsh(_box_mesh(tmp_path / "b.msh", size=0.3))):
+        m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
+        d = m.dim
+        vfix = np.repeat(m.node_bnd > 0, d)
+
+        def vel(sl):
+            return fem.element_vector_mass(m.area[sl], d + 1, d)
+
+        def lap(sl):
+            return fem.element_laplace(m.area[sl], m.grad[sl])
+        fem.assemble(m, vel, d, d, vfix, vfix, symmetric=(d == 3)).destroy()
+        for M in fem.assemble(m, lap, 1, 1, vfix[::d], vfix[::d], lift=True):
+            M.destroy()
+    assert {k: len(f.signatures) for k, f in kernels.items()} == before
