@@ -304,6 +304,12 @@ def boundary_map(gm, nbr, faces):
 
 
 # ---------------------------------------------------------------------------------- partition
+# METIS's balance tolerance for a restart's partition on its checkpoint's particles (cell_work):
+# offline on the 52k / 72k DFG checkpoints, 2% left cells, particles and sub-steps 3.4 / 4.1 / 1.9%
+# and 4.4 / 4.6 / 3.6% apart, 0.5% 0.7 / 0.2 / 1.0% and 0.4 / 1.0 / 0.3%
+RESTART_TOLERANCE = 0.005
+
+
 def checkpoint_flow(path, n_nodes, n_cells, chunk=1 << 22):
     """The nodal velocity (N, d) and the particles per mesh cell (Nc,) of a checkpoint, for
     cell_work; (None, None) for a file that is not one of this mesh's (checkpoint.check_mesh
@@ -368,10 +374,11 @@ def cell_work(gm, case, velocity=None, counts=None):
                     axis=1)
 
 
-def metis_partition(cells, n_nodes, nparts, weights=None):
+def metis_partition(cells, n_nodes, nparts, weights=None, tolerance=0.02):
     """Cell partition by METIS (Debian's libmetis5, 32-bit indices) of the cells' dual graph
     (neighbours across an edge), balancing the cell count, or every column of `weights`
-    ((Nc,) or (Nc, ncon): METIS's multi-constraint k-way partition)."""
+    ((Nc,) or (Nc, ncon): METIS's multi-constraint k-way partition), each part at most
+    `tolerance` above the mean of each."""
     if nparts == 1:
         return np.zeros(len(cells), dtype=np.int64)
     name = ctypes.util.find_library("metis") or "libmetis.so.5"
@@ -393,7 +400,7 @@ def metis_partition(cells, n_nodes, nparts, weights=None):
     lib.METIS_SetDefaultOptions(opts.ctypes.data_as(P))
     part = np.zeros(len(cells), dtype=np.int32)
     objval = idx(0)
-    ubvec = np.full(ncon, 1.02, dtype=np.float32)     # at most 2% above the mean, each
+    ubvec = np.full(ncon, 1.0 + tolerance, dtype=np.float32)
     status = lib.METIS_PartGraphKway(
         ctypes.byref(idx(len(cells))), ctypes.byref(idx(ncon)), xadj.ctypes.data_as(P),
         adjncy.ctypes.data_as(P), vwgt.ctypes.data_as(P), None, None,
@@ -602,8 +609,11 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
         velocity = counts = None
         if velocity_from is not None and comm.size > 1:
             velocity, counts = checkpoint_flow(velocity_from, len(gm.points), len(gm.cells))
+        # a restart's measured particles make the estimate worth a tight balance: 0.5% (the
+        # uniform estimate of a fresh start, 2%)
         part = metis_partition(gm.cells, len(gm.points), comm.size,
-                               cell_work(gm, case, velocity, counts))
+                               cell_work(gm, case, velocity, counts),
+                               tolerance=0.02 if counts is None else RESTART_TOLERANCE)
         return gm, part, split(gm, comm.size, part)
 
     gm, part, parts = on_root(comm, build) or (None, None, None)

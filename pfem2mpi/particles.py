@@ -495,7 +495,9 @@ def _advect(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, n
             _affine(VA, cm, d, mx, acc, D)
             for a in range(d):
                 nx[a] = px[a] + hs * u[a]
-            r, cn = _walk(c, nx, bary, nbr, edge_kind, nlam, D)
+            # the end point is walked to from the midpoint's cell, which lies on the way (from c:
+            # the same cells but a longer walk; jobs/bench_streamlines.py 30.0 -> 32.6 M in 2D)
+            r, cn = _walk(cm, nx, bary, nbr, edge_kind, nlam, D)
             if r == HIT_HALO and c >= n_own_cells:
                 st = MIGRATE
                 break
@@ -693,7 +695,7 @@ def _advect_tri(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bar
             ax, ay = _affine_tri(VA, cm, 2, mx, my)
             nx = px + hs * ux
             ny = py + hs * uy
-            r, cn, n0, n1, n2 = _walk_tri(c, nx, ny, bary, nbr, edge_kind)
+            r, cn, n0, n1, n2 = _walk_tri(cm, nx, ny, bary, nbr, edge_kind)   # (from cm: _advect)
             if r == HIT_HALO and c >= n_own_cells:
                 st = MIGRATE
                 break
