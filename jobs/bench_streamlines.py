@@ -37,10 +37,10 @@ def main():
     parts = P.initial_particles(m, 2, V)
     total, secs = 0, 0.0
     for _ in range(a.steps):
-        P.substeps(parts.x, parts.cell, V, dt, 0.25, 50, m.points, m.cells, m.bary, m.h, parts.nsub, parts.dts)
+        P.substeps(parts.x, parts.cell, V, dt, 0.25, 50, m.points, m.cells, m.bary, m.h, parts.nsub, parts.ntot)
         parts.status[:] = P.ACTIVE
         t0 = time.perf_counter()
-        taken, _ = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+        taken, _ = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, dt, parts.status, V, A,
                             m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
         secs += time.perf_counter() - t0
         total += taken

@@ -19,10 +19,10 @@ def run(dim=2):
     V = np.ones((4, 2))
     parts = P.initial_particles(m, 2, V)
     P.substeps(parts.x, parts.cell, V, 0.1, 0.25, 10, m.points, m.cells, m.bary, m.h, parts.nsub,
-               parts.dts)
+               parts.ntot)
     kind = np.where(m.edge_bnd >= 0, m.edge_bnd, -1)
-    P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, V, m.points,
-             m.cells, m.bary, m.nbr, kind, m.n_own_cells)
+    P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, 0.1, parts.status, V, V,
+             m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, m.cells, m.bary, out)
     P.correct(V, V, 0.1, parts.x, parts.cell, m.cells, m.bary, parts.v)
@@ -71,9 +71,9 @@ def _run3():
                         n_cells=1, cell_gid=np.zeros(1, dtype=np.int64))
     V = np.ones((4, 3))
     parts = P.initial_particles(m, 2, V)
-    P.substeps(parts.x, parts.cell, V, 0.1, 0.25, 10, points, cells, bary, h, parts.nsub, parts.dts)
-    P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, V, points,
-             cells, bary, nbr, kind, 1)
+    P.substeps(parts.x, parts.cell, V, 0.1, 0.25, 10, points, cells, bary, h, parts.nsub, parts.ntot)
+    P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, 0.1, parts.status, V, V,
+             points, cells, bary, nbr, kind, 1)
     out = np.empty_like(parts.v)
     P.interpolate(V, parts.x, parts.cell, cells, bary, out)
     P.correct(V, V, 0.1, parts.x, parts.cell, cells, bary, parts.v)

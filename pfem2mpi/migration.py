@@ -19,8 +19,8 @@ from .parallel import RunError
 
 def wire(d):
     """The message record of one particle in d dimensions."""
-    return np.dtype([("x", "f8", d), ("v", "f8", d), ("dts", "f8"), ("pid", "i8"), ("gcell", "i8"),
-                     ("nsub", "i4"), ("status", "i1")])
+    return np.dtype([("x", "f8", d), ("v", "f8", d), ("pid", "i8"), ("gcell", "i8"),
+                     ("nsub", "i2"), ("ntot", "i2"), ("status", "i1")])
 
 
 class Migrator:
@@ -59,7 +59,7 @@ class Migrator:
             raise RuntimeError(f"rank {self.comm.rank}: particle bound for rank "
                            f"{dest[~np.isin(dest, self.nbrs)][0]}, not a neighbour")
         out = np.empty(len(idx), dtype=self.wire)
-        out["x"], out["v"], out["dts"] = parts.x[idx], parts.v[idx], parts.dts[idx]
+        out["x"], out["v"], out["ntot"] = parts.x[idx], parts.v[idx], parts.ntot[idx]
         out["pid"], out["gcell"] = parts.pid[idx], mesh.cell_gid[parts.cell[idx]]
         out["nsub"], out["status"] = parts.nsub[idx], parts.status[idx]
 
@@ -81,7 +81,7 @@ class Migrator:
         parts.status[idx] = GONE        # removed once, after the last round (run)
         if len(got):
             status = np.where(got["status"] == UNLOCATED, UNLOCATED, ACTIVE)
-            parts.extend(Particles(len(got), x=got["x"], v=got["v"], dts=got["dts"],
+            parts.extend(Particles(len(got), x=got["x"], v=got["v"], ntot=got["ntot"],
                                    pid=got["pid"], cell=self.local_cell(got["gcell"]),
                                    nsub=got["nsub"], status=status))
         self.sent_total += len(idx)

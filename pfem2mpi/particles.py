@@ -38,19 +38,21 @@ PATTERNS = {2: np.array([[2 / 3, 1 / 6, 1 / 6], [0.45, 0.40, 0.15], [0.45, 0.15,
 PATTERN = PATTERNS[2]
 
 VEC = -1   # FIELDS width of the (n, d) fields
-# 8-byte positions, velocities, sub-step lengths and global ids (ids reach step x cells x 12);
-# the local cell and the sub-steps left in 32 bits, the status in 8: 57 bytes a particle in 2D,
-# 73 in 3D (72 and 88 with every field in 8 bytes)
+# 8-byte positions, velocities and global ids (ids reach step x cells x 12); the local cell in
+# 32 bits, the sub-steps left and of the whole step (whose length is dt / ntot) in 16
+# (config: max_substeps <= MAX_SUBSTEPS), the status in 8: 49 bytes a particle in 2D, 65 in 3D
+# (72 and 88 with every field in 8 bytes)
 FIELDS = {"x": (np.float64, VEC), "v": (np.float64, VEC), "pid": (np.int64, 0),
-          "cell": (np.int32, 0), "nsub": (np.int32, 0), "dts": (np.float64, 0),
+          "cell": (np.int32, 0), "nsub": (np.int16, 0), "ntot": (np.int16, 0),
           "status": (np.int8, 0)}
-# the fields a checkpoint stores (checkpoint.write; the cell as its mesh id): nsub, dts and status
-# are set again by every step.  The last good step's copy (State.snapshot) keeps the same.
+MAX_SUBSTEPS = np.iinfo(np.int16).max
+# the fields a checkpoint stores (checkpoint.write; the cell as its mesh id): nsub, ntot and
+# status are set again by every step.  The last good step's copy (State.snapshot) keeps the same.
 CHECKPOINT_FIELDS = ("x", "v", "pid", "cell")
 
 
 class Particles:
-    """Structure of arrays: x, v (n, d); pid, cell (local), nsub, dts, status (n,) (FIELDS).
+    """Structure of arrays: x, v (n, d); pid, cell (local), nsub, ntot, status (n,) (FIELDS).
 
     The dimension d is `dim`, or else the width of the x (or v) given, or else 2.
     The attributes are views of length n into buffers that may be longer, so that removing
@@ -390,8 +392,8 @@ def _clamp(points, cells, c, lam, xp, D):
 
 
 @njit(cache=True)
-def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v, kick, coef,
-              D):
+def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, ntot, v, kick,
+              coef, D):
     """Sub-steps per particle from its local Courant number |V| dt / h; with kick (nl, d)
     non-empty also v -= coef kick(x_p) (the departure half of a trapezoidal rule: one pass over
     the particles for both)."""
@@ -418,12 +420,12 @@ def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dt
         n = int(np.ceil(cfl / courant))
         n = min(max(n, 1), max_sub)
         nsub[p] = n
-        dts[p] = dt / n
+        ntot[p] = n
 
 
 @njit(cache=True, fastmath=True)
-def _advect(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, nbr, edge_kind,
-            n_own_cells, D):
+def _advect(x, v, cell, nsub, ntot, dt, status, VA, V, A_time, points, cells, bary, nbr,
+            edge_kind, n_own_cells, D):
     """X-IVAS (paper eq. 2.7): move along the streamlines of V and integrate the nodal
     acceleration A = (g - Pi) / rho along the same path, with midpoint sub-steps (V, A: the
     step-n fields, or their extrapolation to t^{n+1/2}: see solver.py; VA = cell_forms of
@@ -462,7 +464,7 @@ def _advect(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, n
             px[a] = x[p, a]
             pv[a] = v[p, a]
         n_left = nsub[p]
-        hs = dts[p]
+        hs = dt / ntot[p]
         if st == UNLOCATED:
             r, c = _walk(c, px, bary, nbr, edge_kind, lam, D)
             if r == HIT_OPEN:
@@ -544,8 +546,8 @@ def _held(V, A_time, cells, c, lam, rest, pv, work, D):
         pv[a] += rest * work[a]
 
 
-def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_kind, n_own_cells,
-           A_time=None, forms=None):
+def advect(x, v, cell, nsub, ntot, dt, status, V, A, points, cells, bary, nbr, edge_kind,
+           n_own_cells, A_time=None, forms=None):
     """X-IVAS streamlines (see _advect): the kernel for the dimension of x.
 
     Triangles use _advect_tri, the same steps unrolled for three vertices with the point and
@@ -560,10 +562,10 @@ def advect(x, v, cell, nsub, dts, status, V, A, points, cells, bary, nbr, edge_k
     if forms is None:
         forms = cell_forms(np.hstack([V, A]), cells, bary)
     if x.shape[1] == 2:
-        return _advect_tri(x, v, cell, nsub, dts, status, forms, V, A_time, points, cells, bary,
-                           nbr, edge_kind, n_own_cells)
-    return _advect(x, v, cell, nsub, dts, status, forms, V, A_time, points, cells, bary, nbr,
-                   edge_kind, n_own_cells, _dim(x))
+        return _advect_tri(x, v, cell, nsub, ntot, float(dt), status, forms, V, A_time, points,
+                           cells, bary, nbr, edge_kind, n_own_cells)
+    return _advect(x, v, cell, nsub, ntot, float(dt), status, forms, V, A_time, points, cells,
+                   bary, nbr, edge_kind, n_own_cells, _dim(x))
 
 
 # ------------------------------------------------------------- the triangle streamline kernel
@@ -651,8 +653,8 @@ def _held_tri(V, A_time, cells, c, l0, l1, l2, rest):
 
 
 @njit(cache=True, fastmath=True)
-def _advect_tri(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bary, nbr, edge_kind,
-                n_own_cells):
+def _advect_tri(x, v, cell, nsub, ntot, dt, status, VA, V, A_time, points, cells, bary, nbr,
+                edge_kind, n_own_cells):
     """advect (see _advect) unrolled for triangles: (x, y) and (l0, l1, l2) as scalars."""
     taken = 0
     overruns = 0
@@ -664,7 +666,7 @@ def _advect_tri(x, v, cell, nsub, dts, status, VA, V, A_time, points, cells, bar
         px, py = x[p, 0], x[p, 1]
         vx, vy = v[p, 0], v[p, 1]
         n_left = nsub[p]
-        hs = dts[p]
+        hs = dt / ntot[p]
         if st == UNLOCATED:
             r, c, l0, l1, l2 = _walk_tri(c, px, py, bary, nbr, edge_kind)
             if r == HIT_OPEN:
@@ -817,15 +819,18 @@ def _correct(corr, V, alpha, x, cell, cells, bary, v, D):
                 v[p, a] += fp[a]
 
 
-def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v=None,
+def substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, ntot, v=None,
              kick=None, coef=0.0):
-    """Sub-steps per particle from its local Courant number |V| dt / h: nsub, dts.  With a nodal
-    field kick (nl, d), also v -= coef kick(x_p) in the same pass."""
+    """Sub-steps per particle from its local Courant number |V| dt / h: nsub = ntot (at most
+    max_sub <= MAX_SUBSTEPS; each dt / ntot long).  With a nodal field kick (nl, d), also
+    v -= coef kick(x_p) in the same pass."""
     if kick is None:
         v, kick = np.empty((0, x.shape[1])), np.empty((0, x.shape[1]))
     elif kick.shape != V.shape or v.shape != x.shape:
         raise ValueError(f"substeps: kick {kick.shape} / v {v.shape} against V {V.shape} / x {x.shape}")
-    _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, dts, v,
+    if not 1 <= max_sub <= MAX_SUBSTEPS:
+        raise ValueError(f"substeps: max_sub = {max_sub} outside [1, {MAX_SUBSTEPS}]")
+    _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, ntot, v,
               np.ascontiguousarray(kick, dtype=np.float64), float(coef), _dim(x))
 
 

@@ -226,7 +226,7 @@ class State:
 
     def snapshot(self, into=None):
         """Copies of everything a step changes that a checkpoint of the state before it needs
-        (run.blown_up saves the last good step; restore leaves nsub, dts and status at zero,
+        (run.blown_up saves the last good step; restore leaves nsub, ntot and status at zero,
         which only that save follows).  `into`: the previous snapshot, whose buffers
         are reused while they are large enough, so that the copy made before every step
         allocates nothing (the copy costs about 2% of a 2D step: DFG 2D-2, 17.5 against 17.1 s
@@ -496,14 +496,14 @@ class Solver:
         with self.timer("II_streamlines"):
             P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
                        self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.h,
-                       parts.nsub, parts.dts, v=parts.v, kick=kick, coef=coef)
+                       parts.nsub, parts.ntot, v=parts.v, kick=kick, coef=coef)
             parts.status[:] = P.ACTIVE
             forms = P.cell_forms(np.hstack([Vs, As]), mesh.cells, mesh.bary)
 
             def integrate(pp):
                 t0 = time.perf_counter()
-                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.dts, pp.status, Vs,
-                                       As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
+                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.ntot, dt,
+                                       pp.status, Vs, As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
                                        self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time,
                                        forms=forms)
                 self.counters.kernel_seconds += time.perf_counter() - t0

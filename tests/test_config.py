@@ -61,6 +61,8 @@ def test_override_and_defaults(tmp_path):
     (["time.dt='fast'"], "time.dt"),
     (["particles.min_per_subelement=3", "particles.max_per_subelement=2"], "min"),
     (["particles.max_per_subelement=0"], "per sub-element"),
+    (["particles.max_substeps=40000"],
+     "particles.max_substeps = 40000: must be between 1 and 32767"),
     (["boundary.lid.velocity=['2*q', 0]"], "unknown name"),
     (["boundary.lid.velocity=['2*(x', 0]"], "does not parse"),
     (["boundary.lid.speed=1"], "speed"),

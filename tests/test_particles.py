@@ -56,9 +56,9 @@ def transport(m, V, A, dt, steps, courant=0.25):
     kind = np.where(m.edge_bnd >= 0, OPEN, -1)
     for _ in range(steps):
         P.substeps(parts.x, parts.cell, V, dt, courant, 50, m.points, m.cells, m.bary, m.h,
-                   parts.nsub, parts.dts)
+                   parts.nsub, parts.ntot)
         parts.status[:] = P.ACTIVE
-        P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+        P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, dt, parts.status, V, A,
                  m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
     return parts, x0
 
@@ -295,9 +295,9 @@ def transport3(m, V, A, dt, steps, courant=0.25, per_sub=2):
     x0, v0 = parts.x.copy(), parts.v.copy()
     for _ in range(steps):
         P.substeps(parts.x, parts.cell, V, dt, courant, 50, m.points, m.cells, m.bary, m.h,
-                   parts.nsub, parts.dts)
+                   parts.nsub, parts.ntot)
         parts.status[:] = P.ACTIVE
-        P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+        P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, dt, parts.status, V, A,
                  m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells)
     return parts, x0, v0
 
@@ -322,8 +322,8 @@ def test_uniform_field_moves_tets_particles_by_V_dt(cube):
     # the sub-steps follow |V| dt / (h courant), h = 1/3: ceil(0.374 * 3 / 0.25) = 5
     fresh = P.initial_particles(m, 1, V)
     P.substeps(fresh.x, fresh.cell, V, 1.0, 0.25, 50, m.points, m.cells, m.bary, m.h, fresh.nsub,
-               fresh.dts)
-    assert (fresh.nsub == 5).all() and np.allclose(fresh.dts, 0.2)
+               fresh.ntot)
+    assert (fresh.nsub == 5).all() and (fresh.ntot == 5).all()
 
 
 def test_constant_acceleration_integrates_velocity_3d(cube):
@@ -348,9 +348,9 @@ def test_wall_clamps_and_open_face_gives_outflow_3d(cube):
         parts = P.Particles(len(cell), x=x, v=np.zeros_like(x), cell=cell)
         assert parts.dim == 3
         parts.nsub[:] = 1
-        parts.dts[:] = 1.0
-        taken, over = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V,
-                               A, m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells)
+        parts.ntot[:] = 1
+        taken, over = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, 1.0,
+                               parts.status, V, A, m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells)
         assert taken == len(cell) and over == 0
         assert (parts.status == st).all()
         if st == P.DONE:
@@ -375,8 +375,8 @@ def test_particle_held_at_a_wall_takes_the_boundary_rate_for_the_rest_of_the_ste
     A_time = np.tile([1.0, -2.0, 0.5], (len(m.points), 1))
     parts = P.Particles(len(cell), x=x, v=np.zeros_like(x), cell=cell)
     parts.nsub[:] = 2
-    parts.dts[:] = 0.5
-    taken, _ = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, V, A,
+    parts.ntot[:] = 2
+    taken, _ = P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, 1.0, parts.status, V, A,
                         m.points, m.cells, m.bary, m.nbr, m.edge_kind, m.n_own_cells, A_time=A_time)
     assert taken == len(cell) and (parts.status == P.DONE).all() and (parts.nsub == 0).all()
     assert parts.x[:, 0].max() < 1e-5
@@ -464,10 +464,10 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
     for kernel in (P._advect_tri, lambda *a: P._advect(*a, P.DIM[2])):
         parts = P.initial_particles(m, 2, V)
         P.substeps(parts.x, parts.cell, V, 0.3, 0.25, 50, m.points, m.cells, m.bary, m.h,
-                   parts.nsub, parts.dts)
+                   parts.nsub, parts.ntot)
         parts.status[:] = P.ACTIVE
         forms = P.cell_forms(np.hstack([V, A]), m.cells, m.bary)
-        r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.dts, parts.status, forms, V,
+        r = kernel(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, 0.3, parts.status, forms, V,
                    0.5 * A, m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
         res.append((r, parts))
     (r1, p1), (r2, p2) = res
@@ -478,16 +478,17 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
 
 
 def test_particle_fields_are_compact():
-    """32-bit local cells and sub-step counts, an 8-bit status: 57 bytes a particle in 2D
-    (2 x 8 position, 2 x 8 velocity, 8 id, 8 sub-step length, 4 + 4 + 1), 73 in 3D; the
-    migration record keeps the global cell and id in 64 bits (61 and 77 bytes)."""
+    """32-bit local cells, 16-bit sub-step counts (left and of the whole step), an 8-bit
+    status: 49 bytes a particle in 2D (2 x 8 position, 2 x 8 velocity, 8 id, 4 + 2 + 2 + 1),
+    65 in 3D; the migration record keeps the global cell and id in 64 bits (53 and 69 bytes)."""
     from pfem2mpi.migration import wire
-    for d, size, msg in ((2, 57, 61), (3, 73, 77)):
+    for d, size, msg in ((2, 49, 53), (3, 65, 69)):
         p = P.Particles(10, dim=d)
         assert sum(getattr(p, k).nbytes for k in P.FIELDS) == 10 * size
         assert wire(d).itemsize == msg
     p = P.Particles(3, cell=np.array([0, 2 ** 31 - 1, 5], dtype=np.int64))
     assert p.cell.dtype == np.int32 and p.cell[1] == 2 ** 31 - 1 and p.status.dtype == np.int8
+    assert p.nsub.dtype == p.ntot.dtype == np.int16 and P.MAX_SUBSTEPS == 32767
 
 
 def test_cell_forms_are_the_p1_interpolant():
@@ -566,13 +567,13 @@ def test_migration_wait_is_the_slowest_ranks_integration_time_minus_ones_own(mon
 def test_state_snapshot_reuses_its_buffers_and_restores():
     """State.snapshot(into=previous) copies into the previous snapshot's buffers (no new
     allocation while they are large enough); restore brings back exactly the copied state, in
-    the fields a checkpoint writes (the per-step ones, nsub, dts and status, are not kept)."""
+    the fields a checkpoint writes (the per-step ones, nsub, ntot and status, are not kept)."""
     from types import SimpleNamespace
     from pfem2mpi.solver import State
     rng = np.random.default_rng(3)
     n = 50
     parts = P.Particles(n, x=rng.random((n, 2)), v=rng.random((n, 2)), pid=np.arange(n),
-                        cell=np.arange(n) % 7, nsub=np.ones(n), dts=np.full(n, 0.1),
+                        cell=np.arange(n) % 7, nsub=np.ones(n), ntot=np.full(n, 2),
                         status=np.zeros(n))
     s = State(V=SimpleNamespace(a=rng.random((9, 2))), p=SimpleNamespace(a=rng.random((9, 1))),
               parts=parts, t=0.5, step=3)
@@ -597,7 +598,7 @@ def test_state_snapshot_reuses_its_buffers_and_restores():
     assert np.array_equal(s.V.a, V4)
     # a larger set than the buffers hold gets new ones
     big = P.Particles(80, x=rng.random((80, 2)), v=rng.random((80, 2)), pid=np.arange(80),
-                      cell=np.zeros(80), nsub=np.ones(80), dts=np.ones(80), status=np.zeros(80))
+                      cell=np.zeros(80), nsub=np.ones(80), ntot=np.ones(80), status=np.zeros(80))
     s.parts = big
     third = s.snapshot(second)
     assert len(third["parts"]["pid"]) == 80 and np.array_equal(third["parts"]["pid"], np.arange(80))
@@ -661,19 +662,19 @@ def test_substeps_with_the_departure_kick(cavity):
     V[c] = [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]              # |V| = 2 at the centroid
     G = np.zeros_like(V)
     G[c] = [[0.0, 3.0], [0.0, 3.0], [6.0, 0.0]]              # mean (2, 2)
-    nsub, dts = np.zeros(1, dtype=np.int32), np.zeros(1)
+    nsub, ntot = np.zeros(1, dtype=np.int16), np.zeros(1, dtype=np.int16)
     v = np.array([[1.0, 1.0]])
     dt = 0.6 * m.h[7]                                        # local CFL 1.2: 5 sub-steps of 0.25
     P.substeps(xc[None], np.array([7]), V, dt, 0.25, 50, m.points, m.cells, m.bary, m.h, nsub,
-               dts, v=v, kick=G, coef=0.5)
-    assert nsub[0] == 5 and dts[0] == pytest.approx(dt / 5)
+               ntot, v=v, kick=G, coef=0.5)
+    assert nsub[0] == 5 and ntot[0] == 5
     assert np.allclose(v[0], [0.0, 0.0], rtol=0, atol=1e-14)
     # a whole set: the same bits as interpolate-then-subtract, the sub-steps as without the kick
     parts = P.initial_particles(m, 2, np.zeros((len(m.points), 2)))
     rng = np.random.default_rng(6)
     V, G = rng.normal(size=(2, len(m.points), 2))
     v0 = rng.normal(size=parts.x.shape)
-    n0, d0 = np.zeros(len(parts), np.int32), np.zeros(len(parts))
+    n0, d0 = np.zeros(len(parts), np.int16), np.zeros(len(parts), np.int16)
     P.substeps(parts.x, parts.cell, V, 0.05, 0.25, 50, m.points, m.cells, m.bary, m.h, n0, d0)
     g = np.empty_like(v0)
     P.interpolate(G, parts.x, parts.cell, m.cells, m.bary, g)
@@ -693,7 +694,7 @@ def test_sort_is_by_cell_then_id():
     cell = rng.integers(0, nc, n).astype(np.int32)
     pid = rng.permutation(3 * n)[:n]
     parts = P.Particles(n, x=rng.normal(size=(n, 2)), v=rng.normal(size=(n, 2)), pid=pid,
-                        cell=cell, dts=rng.normal(size=n), nsub=rng.integers(0, 9, n),
+                        cell=cell, ntot=rng.integers(1, 9, n), nsub=rng.integers(0, 9, n),
                         status=rng.integers(0, 5, n))
     order = np.lexsort((pid, cell))
     want = {k: getattr(parts, k)[order].copy() for k in P.FIELDS}
@@ -735,7 +736,7 @@ def test_keep_mask_moves_runs_in_order(frac):
     rng = np.random.default_rng(5)
     for n in (0, 1, 2, 1000):
         parts = P.Particles(n, x=rng.normal(size=(n, 3)), v=rng.normal(size=(n, 3)),
-                            pid=np.arange(n), cell=rng.integers(0, 9, n), dts=rng.normal(size=n),
+                            pid=np.arange(n), cell=rng.integers(0, 9, n), ntot=rng.integers(1, 9, n),
                             nsub=rng.integers(0, 9, n), status=rng.integers(0, 5, n))
         mask = rng.random(n) >= frac
         want = {k: getattr(parts, k)[mask].copy() for k in P.FIELDS}
@@ -747,7 +748,7 @@ def test_keep_mask_moves_runs_in_order(frac):
     # slices): remove 70, keep 500, remove 3, keep 200, ...
     n = 1500
     parts = P.Particles(n, dim=3, x=rng.normal(size=(n, 3)), v=rng.normal(size=(n, 3)),
-                        pid=np.arange(n), cell=rng.integers(0, 9, n), dts=rng.normal(size=n),
+                        pid=np.arange(n), cell=rng.integers(0, 9, n), ntot=rng.integers(1, 9, n),
                         nsub=rng.integers(0, 9, n), status=rng.integers(0, 5, n))
     parts.reserve(2 * n)
     assert len(parts._buf["x"]) > n
