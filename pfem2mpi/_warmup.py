@@ -9,7 +9,7 @@ def run(dim=2):
     if dim == 3:
         return _run3()
     from . import particles as P
-    from .mesh import GlobalMesh, Mesh, geometry, split
+    from .mesh import EDGE_KIND, GlobalMesh, Mesh, geometry, split
     from .projection import NMOM, fit, moments
 
     gm = GlobalMesh(points=np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]),
@@ -20,7 +20,7 @@ def run(dim=2):
     parts = P.initial_particles(m, 2, V)
     P.substeps(parts.x, parts.cell, V, 0.1, 0.25, 10, m.points, m.cells, m.bary, m.h, parts.nsub,
                parts.ntot)
-    kind = np.where(m.edge_bnd >= 0, m.edge_bnd, -1)
+    kind = np.where(m.edge_bnd >= 0, m.edge_bnd, -1).astype(EDGE_KIND)
     P.advect(parts.x, parts.v, parts.cell, parts.nsub, parts.ntot, 0.1, parts.status, V, V,
              m.points, m.cells, m.bary, m.nbr, kind, m.n_own_cells)
     out = np.empty_like(parts.v)
@@ -59,14 +59,15 @@ def _run3():
     from types import SimpleNamespace
 
     from . import particles as P
+    from .mesh import EDGE_KIND, LOCAL
     from .projection import fit, moments, nmom
     from .simplex import cell_geometry
 
     points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    cells = np.array([[0, 1, 2, 3]])
+    cells = np.array([[0, 1, 2, 3]], dtype=LOCAL)
     _, bary, _, h = cell_geometry(points, cells)
-    nbr = np.full((1, 4), -1, dtype=np.int64)
-    kind = np.array([[1, 0, 0, 0]], dtype=np.int64)
+    nbr = np.full((1, 4), -1, dtype=LOCAL)
+    kind = np.array([[1, 0, 0, 0]], dtype=EDGE_KIND)
     m = SimpleNamespace(points=points, cells=cells, bary=bary, h=h, nbr=nbr, n_own_cells=1,
                         n_cells=1, cell_gid=np.zeros(1, dtype=np.int64))
     V = np.ones((4, 3))

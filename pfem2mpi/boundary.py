@@ -13,7 +13,7 @@ import numpy as np
 from mpi4py import MPI
 
 from .expr import evaluate_at, variables
-from .mesh import OPEN, WALL
+from .mesh import EDGE_KIND, OPEN, WALL
 from .parallel import RunError, raise_first
 
 
@@ -26,7 +26,7 @@ class BoundaryConditions:
     p_nodes: np.ndarray       # local nodes with Dirichlet pressure
     p_expr: list              # [(expr, selection of p_nodes)]
     p_names: list             # the boundary name of each entry of p_expr
-    edge_kind: np.ndarray     # (ncl, d + 1) WALL / OPEN for boundary facets (-1 interior)
+    edge_kind: np.ndarray     # (ncl, d + 1) WALL / OPEN of boundary facets, -1 inside (EDGE_KIND)
     pinned: bool              # no pressure boundary: one node's pressure fixed to 0
     source: str = "the case"  # the case file, for messages
 
@@ -160,7 +160,7 @@ def setup(mesh, case):
         p_expr = [(0.0, np.ones(len(zero), dtype=bool))]
         p_names = ["(pinned node)"]
 
-    kind = np.full(mesh.edge_bnd.shape, -1, dtype=np.int64)
+    kind = np.full(mesh.edge_bnd.shape, -1, dtype=EDGE_KIND)
     for b, name in enumerate(names):
         sel = mesh.edge_bnd == b
         kind[sel] = OPEN if "velocity" not in given[name] else WALL

@@ -30,7 +30,10 @@ from .parallel import RunError, on_root, release_freed_memory
 # (the names say "edge" for what is a boundary facet: an edge of a triangle, a face of a tetrahedron)
 EDGE = simplex.FACES[2]          # edge k of a triangle is the one opposite vertex k
 WALL, OPEN = 0, 1                # boundary facet kinds for particles: clamp, or leave (outflow)
+EDGE_KIND = np.int8              # their dtype (boundary.BoundaryConditions.edge_kind)
 INTERIOR, HALO = -1, -2          # entries of `nbr` that are not a local cell: see Mesh.nbr
+LOCAL = np.int32                 # the dtype of the local index arrays: cells, nbr
+MAX_BOUNDARIES = 63              # named boundaries: bits of Mesh.node_bnd, values of edge_bnd (int8)
 
 
 @dataclass
@@ -51,7 +54,7 @@ class Mesh:
     """Rank-local mesh; see the module docstring for the numbering."""
     comm: object
     points: np.ndarray       # (nl, d) local nodes
-    cells: np.ndarray        # (ncl, d + 1) local node indices
+    cells: np.ndarray        # (ncl, d + 1) local node indices (LOCAL: int32, as nbr)
     n_own_cells: int
     n_own_nodes: int
     cell_gid: np.ndarray     # (ncl,) mesh cell id
@@ -60,7 +63,7 @@ class Mesh:
     node_mid: np.ndarray     # (nl,) mesh (file) node id
     node_range: tuple
     nbr: np.ndarray          # (ncl, d + 1) neighbour across facet k: local cell, -1 boundary, -2 off-rank
-    edge_bnd: np.ndarray     # (ncl, d + 1) boundary index of facet k, -1 if not on the boundary
+    edge_bnd: np.ndarray     # (ncl, d + 1) boundary index of facet k, -1 if not on the boundary (int8)
     node_bnd: np.ndarray     # (nl,) int64 bit mask of the boundaries a node lies on
     names: list
     n_nodes: int             # global counts
@@ -161,6 +164,10 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
         if not names:
             raise RunError(f"mesh {path!r} has no named physical {group} groups: the boundaries "
                            "must be named physical groups")
+        if len(names) > MAX_BOUNDARIES:
+            raise RunError(f"mesh {path!r} names {len(names)} physical {group} groups; at most "
+                           f"{MAX_BOUNDARIES} boundaries are supported (merge groups that share "
+                           "a boundary condition)")
     finally:
         if own:
             gmsh.finalize()
@@ -526,11 +533,14 @@ def split(gm, nparts, part=None):
         nb = nbr_g[lc]
         lnb = np.where(nb >= 0, cidx[np.maximum(nb, 0)], INTERIOR)
         lnb = np.where((nb >= 0) & (lnb < 0), HALO, lnb)
-        out.append(dict(points=gm.points[lnodes], cells=lidx[gm.cells[lc]], n_own_cells=len(own),
+        # the local index arrays in 32 bits (a rank's cells and nodes stay far below 2^31)
+        out.append(dict(points=gm.points[lnodes], cells=lidx[gm.cells[lc]].astype(LOCAL),
+                        n_own_cells=len(own),
                         n_own_nodes=len(onodes), cell_gid=lc, cell_owner=part[lc],
                         node_gid=gid[lnodes], node_mid=lnodes,
-                        node_range=(int(starts[r]), int(starts[r + 1])), nbr=lnb,
-                        edge_bnd=edge_bnd_g[lc], node_bnd=node_bnd[lnodes], names=list(gm.names),
+                        node_range=(int(starts[r]), int(starts[r + 1])), nbr=lnb.astype(LOCAL),
+                        edge_bnd=edge_bnd_g[lc].astype(np.int8), node_bnd=node_bnd[lnodes],
+                        names=list(gm.names),
                         n_nodes=N, n_cells=Nc, neighbours=np.setdiff1d(np.unique(part[ghost]), [r]),
                         fingerprint=fp))
     return out

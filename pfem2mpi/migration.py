@@ -31,7 +31,7 @@ class Migrator:
         self.comm = mesh.comm
         self.nbrs = [int(r) for r in mesh.neighbours]
         self.wire = wire(mesh.dim)
-        self._order = np.argsort(mesh.cell_gid)
+        self._order = np.argsort(mesh.cell_gid).astype(np.int32)
         self._sorted = mesh.cell_gid[self._order]
         self.sent_total = 0      # particles sent, their bytes, exchange rounds (this process)
         self.bytes_total = 0

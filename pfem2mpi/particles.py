@@ -765,7 +765,7 @@ def _audit(x, cell, bary, n_own_cells, tol, D):
     d = len(D)
     xp = np.empty(d)
     lam = np.empty(d + 1)
-    counts = np.zeros((n_own_cells, d + 1), dtype=np.int64)
+    counts = np.zeros((n_own_cells, d + 1), dtype=np.int32)
     bad = -1
     for p in range(len(cell)):
         c = cell[p]

@@ -155,6 +155,15 @@ SORT_EVERY = 5
 AUDIT_TOL = 1e-9
 
 
+def fewest(counts):
+    """(count, cell, sub-element) of the emptiest owned sub-element in counts (n_own_cells,
+    d + 1), the first of the fewest; None without owned cells."""
+    if not counts.size:
+        return None
+    j, k = np.unravel_index(int(np.argmin(counts)), counts.shape)
+    return int(counts[j, k]), int(j), int(k)
+
+
 def build_operators(mesh, bc, case, dt):
     """The constant operators: K, G and V's right-hand side applied cell by cell (cellops.py),
     the two implicit systems assembled and their solvers set up once (factorised, or CG with a
@@ -320,7 +329,7 @@ class Solver:
         self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
         np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
         self.counters = Counters(setup_seconds=setup_seconds)
-        self.reseeded = None       # (particles, step, particles.Reseeded) of the last reseeding
+        self.reseeded = None       # (particles, step, stray, fewest) of the last reseeding
         self.timer = Timer(self.counters)
         # work fields
         self.A = Nodal(mesh, d)
@@ -413,7 +422,9 @@ class Solver:
             s.deleted += self.comm.allreduce(r.deleted, op=MPI.SUM)
         s.t = t1
         s.step += 1
-        self.reseeded = (s.parts, s.step, r)      # the audit of this set at this step, for health()
+        # the audit of this set at this step, for health(): its fewest particles in a sub-element
+        # (not the counts, n_own_cells x (d + 1), kept through the next step's peak)
+        self.reseeded = (s.parts, s.step, r.stray, fewest(r.counts))
         return V0
 
     def acceleration(self, s, VD0, VD1):
@@ -673,23 +684,22 @@ class Solver:
                    f"{int(m.cell_gid[j])} at {point_str(m.points[m.cells[j]].mean(axis=0))}")
         else:
             pt = s.parts
-            parts, step, r = self.reseeded if self.reseeded is not None else (None, None, None)
-            if parts is pt and step == s.step:       # the reseeding's pass audited this set
-                stray, counts = r.stray, r.counts
-            else:
+            parts, step, stray, least = self.reseeded or (None, None, None, None)
+            if parts is not pt or step != s.step:    # not the set the reseeding's pass audited
                 first, counts = P.audit(pt.x, pt.cell, m.bary, m.n_own_cells, AUDIT_TOL)
                 stray = None if first < 0 else (int(pt.pid[first]), pt.x[first], int(pt.cell[first]))
+                least = fewest(counts)
             pmin = self.pc["min_per_subelement"]
             if stray is not None:
                 pid, x, cell = stray
                 where = (f"outside its cell {int(m.cell_gid[cell])}"
                          if 0 <= cell < m.n_own_cells else "in a cell this rank does not own")
                 msg = f"particle {pid} at {point_str(x, '.6g')} is {where} (rank {comm.rank})"
-            elif len(counts) and counts.min() < pmin:
-                j, k = np.unravel_index(int(np.argmin(counts)), counts.shape)
+            elif least is not None and least[0] < pmin:
+                n, j, k = least
                 msg = (f"sub-element {k} of mesh cell {int(m.cell_gid[j])} near "
                        f"{point_str(m.points[m.cells[j]].mean(axis=0))} holds "
-                       f"{int(counts[j, k])} particle(s) after reseeding "
+                       f"{n} particle(s) after reseeding "
                        f"(particles.min_per_subelement = {pmin})")
         msgs = comm.allgather(msg)
         problem = next((q for q in msgs if q is not None), None)

@@ -26,19 +26,22 @@ def stepped():
 
 def test_health_uses_the_reseeding_audit(stepped):
     sv, s = stepped
-    parts, step, r = sv.reseeded
-    assert parts is s.parts and step == s.step == 1 and r.stray is None
+    parts, step, stray, least = keep = sv.reseeded
+    assert parts is s.parts and step == s.step == 1 and stray is None
+    # what the step keeps of its audit is the emptiest sub-element (count, cell, sub-element)
+    _, counts = P.audit(s.parts.x, s.parts.cell, sv.mesh.bary, sv.mesh.n_own_cells, 1e-9)
+    assert least == SV.fewest(counts) and least[0] == counts.min() >= 1
+    assert counts[least[1], least[2]] == least[0]
+    assert SV.fewest(np.array([[3, 2, 5], [1, 4, 1]])) == (1, 1, 0)
     assert sv.health(s, 100.0)[0] is None
     # the step's audit is what health reads: a stray particle in it is reported
-    sv.reseeded = (s.parts, s.step, r._replace(stray=(1234, np.array([0.5, 0.25]), 0)))
+    sv.reseeded = (s.parts, s.step, (1234, np.array([0.5, 0.25]), 0), least)
     problem = sv.health(s, 100.0)[0]
     assert problem.startswith("particle 1234 at (0.5, 0.25) is outside its cell")
-    counts = r.counts.copy()
-    counts[3, 1] = 0
-    sv.reseeded = (s.parts, s.step, r._replace(counts=counts))
+    sv.reseeded = (s.parts, s.step, None, (0, 3, 1))
     problem = sv.health(s, 100.0)[0]
     assert "sub-element 1 of mesh cell" in problem and "holds 0 particle(s)" in problem
-    sv.reseeded = (s.parts, s.step, r)
+    sv.reseeded = keep
 
 
 def test_health_audits_a_set_it_has_no_audit_for(stepped):
@@ -47,7 +50,7 @@ def test_health_audits_a_set_it_has_no_audit_for(stepped):
     x0 = s.parts.x[7].copy()
     try:
         s.parts.x[7] += 5.0                       # far outside its cell
-        sv.reseeded = (P.Particles(dim=2), s.step, keep[2])   # an audit of another set
+        sv.reseeded = (P.Particles(dim=2), s.step, None, keep[3])   # an audit of another set
         problem = sv.health(s, 100.0)[0]
         assert problem.startswith(f"particle {int(s.parts.pid[7])} at ") and "outside its cell" in problem
         sv.reseeded = None

@@ -119,6 +119,29 @@ def test_mesh_without_physical_names_is_rejected(tmp_path):
         read_gmsh(path)
 
 
+def test_mesh_with_more_boundaries_than_the_bit_masks_hold_is_rejected(tmp_path):
+    """64 named boundary curves (the node masks hold 63): one clear error, not a wrapped bit."""
+    import gmsh
+    path = str(tmp_path / "many.msh")
+    gmsh.initialize(readConfigFiles=False)
+    gmsh.option.setNumber("General.Terminal", 0)
+    gmsh.model.add("many")
+    n = 64
+    pts = [gmsh.model.geo.addPoint(np.cos(2 * np.pi * i / n), np.sin(2 * np.pi * i / n), 0, 0.2)
+           for i in range(n)]
+    lines = [gmsh.model.geo.addLine(pts[i], pts[(i + 1) % n]) for i in range(n)]
+    gmsh.model.geo.addPlaneSurface([gmsh.model.geo.addCurveLoop(lines)])
+    gmsh.model.geo.synchronize()
+    for i, ln in enumerate(lines):
+        gmsh.model.setPhysicalName(1, gmsh.model.addPhysicalGroup(1, [ln]), f"side{i}")
+    gmsh.model.addPhysicalGroup(2, [1])
+    gmsh.model.mesh.generate(2)
+    gmsh.write(path)
+    gmsh.finalize()
+    with pytest.raises(RunError, match="names 64 physical curve groups; at most 63 boundaries"):
+        read_gmsh(path)
+
+
 @pytest.mark.parametrize("version", [2.2, 4.1])
 def test_msh_versions_keep_boundary_names(tmp_path, version):
     """gmsh 2.2 and 4.1 files give the same mesh and the same named boundaries."""
