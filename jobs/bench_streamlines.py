@@ -16,7 +16,7 @@ from mpi4py import MPI
 
 from pfem2mpi import geometry, particles as P
 from pfem2mpi._warmup import run as warmup
-from pfem2mpi.mesh import OPEN, WALL, Mesh, geometry as mgeom, read_gmsh, split
+from pfem2mpi.mesh import EDGE_KIND, OPEN, WALL, Mesh, geometry as mgeom, read_gmsh, split
 
 
 def main():
@@ -33,7 +33,8 @@ def main():
     V = np.stack([4 * 1.5 * y * (0.41 - y) / 0.41 ** 2, 0 * y], 1)
     A = np.zeros_like(V)
     dt = a.cfl * m.h.min() / 1.5
-    kind = np.where(m.edge_bnd >= 0, np.where(np.isin(m.edge_bnd, [m.names.index("outlet")]), OPEN, WALL), -1)
+    kind = np.where(m.edge_bnd >= 0, np.where(np.isin(m.edge_bnd, [m.names.index("outlet")]), OPEN, WALL),
+                    -1).astype(EDGE_KIND)        # the dtype of boundary.BoundaryConditions.edge_kind
     parts = P.initial_particles(m, 2, V)
     total, secs = 0, 0.0
     for _ in range(a.steps):
