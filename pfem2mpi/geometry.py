@@ -521,6 +521,27 @@ def cavity3d(params, path, max_cells=None):
         _mesh_and_write(volume, groups, fields, path, max_cells, dim=3)
 
 
+def box(params, path, max_cells=None):
+    """A box [x0, x1] x [y0, y1] x [z0, z1] of uniform size (for exact solutions in 3D).
+
+    Names (surfaces): "left" (x=x0), "right" (x=x1), "bottom" (y=y0), "top" (y=y1), "back"
+    (z=z0), "front" (z=z1).  Params: size (0.1), x0, y0, z0 (0), x1, y1, z1 (1).
+    """
+    p = _params("box", params, size=0.1, x0=0.0, x1=1.0, y0=0.0, y1=1.0, z0=0.0, z1=1.0)
+    lo, hi = [p["x0"], p["y0"], p["z0"]], [p["x1"], p["y1"], p["z1"]]
+    if not all(b > a for a, b in zip(lo, hi)):
+        raise ValueError(f"box: needs x1 > x0, y1 > y0 and z1 > z0, got {p}")
+    with _new_model("box"):
+        volume = gmsh.model.occ.addBox(*lo, *(b - a for a, b in zip(lo, hi)))
+        gmsh.model.occ.synchronize()
+        names = (("left", "right"), ("bottom", "top"), ("back", "front"))
+        groups = {names[axis][side]: _planar_faces(axis, (lo, hi)[side][axis])
+                  for axis in range(3) for side in range(2)}
+        faces = [t for _, t in gmsh.model.getEntities(2)]
+        fields = [_distance_threshold(faces, p["size"], p["size"], 0.0, 1.0, dim=2)]
+        _mesh_and_write(volume, groups, fields, path, max_cells, dim=3)
+
+
 # --------------------------------------------------------------------------
 # public API
 
@@ -532,6 +553,7 @@ GENERATORS = {
     "rectangle": rectangle,
     "dfg3d": dfg3d,
     "cavity3d": cavity3d,
+    "box": box,
 }
 
 

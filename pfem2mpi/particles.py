@@ -1035,88 +1035,169 @@ def _dist(x, y):
     return np.sqrt(s)
 
 
+# the state of a path traced back from a node (backtrack.py): position, local cell, the
+# acceleration integrated so far, the velocity at the node, the time spent inside the domain,
+# the sub-steps left and their length, its status (ACTIVE; DONE with out set; MIGRATE: to be
+# continued by the owner of `cell`; GONE: left this rank's cells from an owned cell, the node
+# keeps its fallback) and the value it brings (out)
+PATH_FIELDS = {"x": (np.float64, VEC), "cell": (np.int32, 0), "g": (np.float64, VEC),
+               "u0": (np.float64, VEC), "elapsed": (np.float64, 0), "left": (np.int32, 0),
+               "hs": (np.float64, 0), "status": (np.int8, 0), "out": (np.float64, VEC)}
+
+
+def new_paths(n, d):
+    """Zeroed arrays for n paths in d dimensions (PATH_FIELDS)."""
+    return {k: np.zeros((n, d) if w == VEC else n, dtype=t) for k, (t, w) in PATH_FIELDS.items()}
+
+
 @njit(cache=True)
-def _backtrack(nodes, node_cell, V, A, A_time, dt, courant, max_sub, points, cells, bary, nbr,
-               edge_kind, node_h, out, D):
-    """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
-    backwards from the node for dt (midpoint sub-steps) and set out[i] = V(x_d) - V(x_i) plus
-    the acceleration A integrated along the path, i.e. the increment a particle arriving at the
-    node would have brought.  A path that reaches the domain's boundary before dt (the fluid entered there) stops
-    at the entry point x_b and takes V(x_b) plus the rest of dt times A_time(x_b), the local rate
-    dV_D/dt of the boundary value: before it entered, that fluid did not move through the mesh.
-    Returns the number of nodes whose path left this rank's cells (those keep the value already
-    in out)."""
+def _backtrack_start(nodes, node_cell, V, dt, courant, max_sub, points, cells, bary, node_h,
+                     x, cell, u0, left, hs, D):
+    """The paths' first state: at the node, in a cell of it, with the velocity there and the
+    sub-steps its speed and the smallest cell around it ask for."""
     d = len(D)
     px = np.empty(d)
-    mx = np.empty(d)
-    u0 = np.empty(d)
     u = np.empty(d)
-    acc = np.empty(d)
-    g = np.empty(d)
-    zero = np.zeros(d)
     lam = np.empty(d + 1)
-    mlam = np.empty(d + 1)
-    failed = 0
     for q in range(len(nodes)):
         i = nodes[q]
         c = node_cell[i]
         for a in range(d):
             px[a] = points[i, a]
-            g[a] = 0.0
+            x[q, a] = px[a]
         _lam(bary, c, px, lam, D)
-        _interp(V, cells, c, lam, u0, D)
-        speed = _dist(u0, zero)
-        n = int(np.ceil(speed * dt / (courant * node_h[i])))
+        _interp(V, cells, c, lam, u, D)
+        for a in range(d):
+            u0[q, a] = u[a]
+        n = int(np.ceil(_dist(u, np.zeros(d)) * dt / (courant * node_h[i])))
         n = min(max(n, 1), max_sub)
-        hs = dt / n
-        elapsed = 0.0         # time spent inside the domain
+        cell[q] = c
+        left[q] = n
+        hs[q] = dt / n
+
+
+@njit(cache=True)
+def _backtrack_paths(x, cell, g, u0, elapsed, left, hs, status, out, V, A, A_time, dt, points,
+                     cells, bary, nbr, edge_kind, n_own_cells, D):
+    """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
+    backwards from the node for dt (midpoint sub-steps) and set out = V(x_d) - V(x_i) plus the
+    acceleration A integrated along the path, i.e. the increment a particle arriving at the
+    node would have brought.  A path that reaches the domain's boundary before dt (the fluid
+    entered there) stops at the entry point x_b and takes V(x_b) plus the rest of dt times
+    A_time(x_b), the local rate dV_D/dt of the boundary value: before it entered, that fluid
+    did not move through the mesh.
+
+    Works on the ACTIVE paths.  A sub-step that leaves this rank's cells from a ghost cell is
+    left to that cell's owner (MIGRATE, with the state at the sub-step's start: the owner
+    repeats it with the same numbers, so the value does not depend on the partition); one that
+    leaves them from an owned cell (a sub-step longer than the ghost layer) ends the path (GONE).
+    The others end DONE with out set."""
+    d = len(D)
+    px = np.empty(d)
+    sx = np.empty(d)
+    mx = np.empty(d)
+    u = np.empty(d)
+    acc = np.empty(d)
+    gp = np.empty(d)
+    zero = np.zeros(d)
+    lam = np.empty(d + 1)
+    mlam = np.empty(d + 1)
+    for q in range(len(cell)):
+        if status[q] != ACTIVE:
+            continue
+        c = cell[q]
+        for a in range(d):
+            px[a] = x[q, a]
+            gp[a] = g[q, a]
+        el = elapsed[q]
+        n_left = left[q]
+        h = hs[q]
+        _lam(bary, c, px, lam, D)
         code = 0
-        for _ in range(n):
+        st = DONE
+        while n_left > 0:
             _interp(V, cells, c, lam, u, D)
             for a in range(d):
-                mx[a] = px[a] - 0.5 * hs * u[a]
+                mx[a] = px[a] - 0.5 * h * u[a]
             code, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam, D)
+            if code == 2:
+                st = MIGRATE if c >= n_own_cells else GONE
+                break
             if code == 1:     # entered in the first half of this sub-step: at mx (clamped)
                 _interp(A, cells, c, lam, acc, D)
-                tau = min(_dist(mx, px) / max(_dist(u, zero), 1e-300), hs)
+                tau = min(_dist(mx, px) / max(_dist(u, zero), 1e-300), h)
                 for a in range(d):
-                    g[a] += tau * acc[a]
+                    gp[a] += tau * acc[a]
                     px[a] = mx[a]
-                elapsed += tau
+                el += tau
                 c = cm
                 for k in range(d + 1):
                     lam[k] = mlam[k]
-            if code != 0:
                 break
             _interp(V, cells, cm, mlam, u, D)
             _interp(A, cells, cm, mlam, acc, D)
             for a in range(d):
-                mx[a] = px[a]                 # the sub-step's start
-                px[a] = px[a] - hs * u[a]
-            code, c = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam, D)
-            tau = hs if code != 1 else min(_dist(px, mx) / max(_dist(u, zero), 1e-300), hs)
+                sx[a] = px[a]                 # the sub-step's start
+                px[a] = px[a] - h * u[a]
+            code, cn = _locate_inside(c, px, points, cells, bary, nbr, edge_kind, lam, D)
+            if code == 2:
+                for a in range(d):
+                    px[a] = sx[a]
+                st = MIGRATE if c >= n_own_cells else GONE
+                break
+            tau = h if code != 1 else min(_dist(px, sx) / max(_dist(u, zero), 1e-300), h)
             for a in range(d):
-                g[a] += tau * acc[a]
-            elapsed += tau
+                gp[a] += tau * acc[a]
+            el += tau
+            c = cn
+            n_left -= 1
             if code != 0:
                 break
-        if code == 2:
-            failed += 1
+        status[q] = st
+        if st == MIGRATE:
+            cell[q] = c
+            elapsed[q] = el
+            left[q] = n_left
+            for a in range(d):
+                x[q, a] = px[a]
+                g[q, a] = gp[a]
+        if st != DONE:
             continue
         _interp(V, cells, c, lam, u, D)
         if code == 1:
             _interp(A_time, cells, c, lam, acc, D)
             for a in range(d):
-                u[a] += (dt - elapsed) * acc[a]
+                u[a] += (dt - el) * acc[a]
         for a in range(d):
-            out[i, a] = u[a] + g[a] - u0[a]
-    return failed
+            out[q, a] = u[a] + gp[a] - u0[q, a]
+
+
+def backtrack_start(paths, nodes, node_cell, V, dt, courant, max_sub, points, cells, bary,
+                    node_h):
+    """Fill `paths` (new_paths(len(nodes), d)) with the first state of each node's path."""
+    p = paths
+    _backtrack_start(nodes, node_cell, V, float(dt), courant, max_sub, points, cells, bary,
+                     node_h, p["x"], p["cell"], p["u0"], p["left"], p["hs"], _dim(points))
+    p["status"][:] = ACTIVE
+
+
+def backtrack_paths(paths, V, A, A_time, dt, points, cells, bary, nbr, edge_kind, n_own_cells):
+    """Advance the ACTIVE paths (see _backtrack_paths)."""
+    p = paths
+    _backtrack_paths(p["x"], p["cell"], p["g"], p["u0"], p["elapsed"], p["left"], p["hs"],
+                     p["status"], p["out"], V, A, A_time, float(dt), points, cells, bary, nbr,
+                     edge_kind, n_own_cells, _dim(points))
 
 
 def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
               node_h, out, A_time=None):
-    """See _backtrack (A_time defaults to zero); returns the number of nodes whose path left
-    this rank's cells."""
+    """The paths of `nodes` on these cells alone (backtrack.trace continues them on other
+    ranks): out[i] for each path that ends here; returns the number of the others (their
+    nodes keep the value in out).  A_time defaults to zero."""
     A_time = np.zeros_like(V) if A_time is None else A_time
-    return _backtrack(nodes, node_cell, V, A, A_time, dt, courant, max_sub, points, cells, bary,
-                      nbr, edge_kind, node_h, out, _dim(points))
+    paths = new_paths(len(nodes), points.shape[1])
+    backtrack_start(paths, nodes, node_cell, V, dt, courant, max_sub, points, cells, bary, node_h)
+    backtrack_paths(paths, V, A, A_time, dt, points, cells, bary, nbr, edge_kind, len(cells))
+    done = paths["status"] == DONE
+    out[nodes[done]] = paths["out"][done]
+    return int((~done).sum())

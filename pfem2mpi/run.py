@@ -376,6 +376,7 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         "halo_overruns": comm.allreduce(c.overruns, op=MPI.SUM),
         "empty_node_projections": comm.allreduce(c.empty_nodes, op=MPI.SUM),
         "empty_node_backtracks_failed": comm.allreduce(c.backtrack_failed, op=MPI.SUM),
+        "empty_node_paths_handed_on": comm.allreduce(c.backtrack_sent, op=MPI.SUM),
         "migration": {"sent": comm.allreduce(solver.migrator.sent_total, op=MPI.SUM),
                       "rounds": solver.migrator.rounds_total,
                       # per rank: seconds in the exchanges, and the part of them spent waiting

@@ -91,7 +91,7 @@ import numpy as np
 from mpi4py import MPI
 from petsc4py import PETSc
 
-from . import cellops, fem, particles as P
+from . import backtrack, cellops, fem, particles as P
 from .boundary import require_finite, setup as setup_bc
 from .boundary_accel import BoundaryAcceleration
 from .expr import evaluate_at
@@ -273,6 +273,7 @@ class Counters:
     overruns: int = 0
     empty_nodes: int = 0
     backtrack_failed: int = 0
+    backtrack_sent: int = 0      # paths of empty nodes handed to another rank (this run's)
     cfl_max: float = 0.0
     solves: int = 0          # this run's solves of each constant system, and their iterations
     iterations: dict = field(default_factory=lambda: {"vel_": 0, "p_": 0})
@@ -326,8 +327,13 @@ class Solver:
         self.migrator = Migrator(mesh)
         self.node_cell = np.zeros(len(mesh.points), dtype=np.int64)   # a local cell of each node
         self.node_cell[mesh.cells[::-1].ravel()] = np.repeat(np.arange(len(mesh.cells))[::-1], d + 1)
-        self.node_h = np.full(len(mesh.points), np.inf)       # smallest size of the cells around
-        np.minimum.at(self.node_h, mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
+        # the smallest size of the cells around each node (the owner's value on the outer ghost
+        # nodes too, whose cells are not all local: back-traced paths run there)
+        node_h = Nodal(mesh, 1)
+        node_h.a[:] = np.inf
+        np.minimum.at(node_h.a[:, 0], mesh.cells.ravel(), np.repeat(mesh.h, d + 1))
+        node_h.update()
+        self.node_h = node_h.a[:, 0].copy()
         self.counters = Counters(setup_seconds=setup_seconds)
         self.reseeded = None       # (particles, step, stray, fewest) of the last reseeding
         self.timer = Timer(self.counters)
@@ -558,11 +564,14 @@ class Solver:
             # integrating all of the acceleration along its path (also the share the real
             # particles get as trapezoidal halves; Kovasznay flow, h = 0.025, max CFL 5.2 /
             # 10.4: L2 1.89e-3 / 7.08e-3 -> 8.3e-4 / 1.6e-3 against the halves at the node)
-            A_path = As - (self.grad_free * split) / rho if trapezoid and len(empty) else As
-            self.counters.backtrack_failed += P.backtrack(
-                empty, self.node_cell, Vs, A_path, dt, self.pc["substep_courant"],
-                self.pc["max_substeps"], mesh.points, mesh.cells, mesh.bary, mesh.nbr,
-                bc.edge_kind, self.node_h, self.dVhh.a, A_time=self.A_time)
+            # (on every rank: paths cross into other ranks' cells, backtrack.py)
+            A_path = As - (self.grad_free * split) / rho if trapezoid else As
+            gone, sent = backtrack.trace(
+                mesh, self.migrator.local_cell, empty, self.node_cell, Vs, A_path, self.A_time,
+                dt, self.pc["substep_courant"], self.pc["max_substeps"], self.node_h,
+                bc.edge_kind, self.dVhh.a)
+            self.counters.backtrack_failed += gone
+            self.counters.backtrack_sent += sent
             if trapezoid:               # the arrival half of grad p^n, at the nodes (VII hands it
                 self.arrival_kick[:] = -(self.w_arrival * dt / rho) * split   # to the particles)
                 self.dVhh.a[:] += self.arrival_kick

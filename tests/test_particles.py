@@ -519,8 +519,8 @@ def test_warmup_3d():
     from pfem2mpi._warmup import run
     run(dim=3)
     from pfem2mpi.projection import _moments
-    for k in (P._advect, P._substeps, P._interpolate, P._backtrack, P._audit, P._subelement,
-              P._reseed_plan, P._cell_forms, P._correct, _moments):
+    for k in (P._advect, P._substeps, P._interpolate, P._backtrack_start, P._backtrack_paths,
+              P._audit, P._subelement, P._reseed_plan, P._cell_forms, P._correct, _moments):
         assert 3 in [sig[-1].count for sig in k.signatures], k
 
 

@@ -117,3 +117,58 @@ def test_flow_through_velocity_boundaries_agrees_across_rank_counts(tmp_path):
             assert np.abs(a[k] - b[k]).max() <= 1e-10 * np.abs(a[k]).max(), (n, k)  # 1e-15, 3e-14
         assert sb["particles"] == sa["particles"]
         assert sb["empty_node_projections"] == sa["empty_node_projections"]
+
+
+@pytest.fixture(scope="module")
+def ethier_steinman(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("verify_es"))
+    env = {"PFEM2MPI_CACHE": os.path.join(out, "cache")}
+    return {h: verify.run_one("ethier_steinman", h, 2.0, 2, out, [], env) for h in (0.25, 0.125)}
+
+
+@pytest.mark.mpi
+def test_ethier_steinman_3d_errors_and_order(ethier_steinman):
+    """The 3D exact solution (a Beltrami flow through every face of [-1, 1]^3, to t = 2) on
+    tetrahedra, max CFL 2.4-2.6: relative L2 2.17e-2 / 5.55e-3 at h = 0.25 / 0.125, order
+    1.97 (1.95 on to h = 0.0625, 1.43e-3: README, Verification); the rms error within four
+    cells of the boundary 0.97 times the rest."""
+    import math
+    a, b = ethier_steinman[0.25], ethier_steinman[0.125]
+    assert 2.3 < a["cfl_max"] < 2.5 and 2.5 < b["cfl_max"] < 2.7   # measured 2.36, 2.62
+    assert a["l2"] < 0.023 and b["l2"] < 0.0059                    # measured 0.02173, 0.00555
+    assert math.log(a["l2"] / b["l2"]) / math.log(2.0) > 1.85      # measured 1.97
+    assert b["rms_boundary"] < 1.5 * b["rms_interior"]             # measured 0.97
+
+
+@pytest.mark.mpi
+def test_3d_flow_through_velocity_boundaries_agrees_across_rank_counts(tmp_path):
+    """Ethier-Steinman on h = 0.25 at max CFL about 5 for 6 steps on 1, 2 and 3 ranks: every
+    face is a velocity boundary the fluid enters and leaves, and the fields agree to round-off.
+    The nodes next to the inflow that no particle reaches are traced back across the
+    partition (backtrack.py): before, a path that left the rank's cells kept the fallback
+    dt a^n and the 2-rank fields differed from the 1-rank ones by up to 0.6 (1 path of 199
+    in the first step; measured now: 2 / 9 paths handed on, none lost)."""
+    import numpy as np
+    from conftest import mpirun
+    from pfem2mpi.io import read_fields
+    sol = verify.SOLUTIONS["ethier_steinman"]
+    case = tmp_path / "es.toml"
+    case.write_text(verify.case_text(sol, 0.25, 4.0 * 0.25 / sol["umax"]))
+    env = {"PFEM2MPI_CACHE": str(tmp_path / "cache")}
+    runs = {}
+    for n in (1, 2, 3):
+        d = tmp_path / f"n{n}"
+        r = mpirun(n, [str(case), "--out", str(d), "--steps", "6", "--quiet"], env=env)
+        assert r.returncode == 0, r.stderr[-3000:]
+        runs[n] = (read_fields(d), json.loads((d / "summary.json").read_text()))
+    a, sa = runs[1]
+    assert a["step"] == 6 and 4.3 < sa["cfl_max"] < 5.3
+    assert sa["empty_node_projections"] > 10
+    assert sa["empty_node_paths_handed_on"] == 0
+    for n in (2, 3):
+        b, sb = runs[n]
+        for k in ("velocity", "pressure"):
+            assert np.abs(a[k] - b[k]).max() <= 1e-10 * np.abs(a[k]).max(), (n, k)
+        assert sb["particles"] == sa["particles"]
+        assert sb["empty_node_projections"] == sa["empty_node_projections"]
+        assert sb["empty_node_paths_handed_on"] > 0 and sb["empty_node_backtracks_failed"] == 0

@@ -1,6 +1,6 @@
 """The warm-up compiles every kernel signature a run uses: after _warmup.run(2) and run(3), a 2D
-and a 3D run on two ranks (with migration, reseeding, output, a checkpoint and a restart from it)
-compile nothing more.  A kernel compiled inside a run would be compiled by every rank at once
+and a 3D run on two ranks (with migration, reseeding, nodes traced back from an inlet, output, a
+checkpoint and a restart from it) compile nothing more.  A kernel compiled inside a run would be compiled by every rank at once
 (numba's on-disk cache written concurrently) and inside the timings; the kernels are typed by the
 dtypes and layouts of their arrays, so a field or mesh array whose dtype changes must change in
 the warm-up too."""
@@ -31,8 +31,8 @@ run.warmup(comm, 2)
 run.warmup(comm, 3)
 before = {k: len(f.signatures) for k, f in kernels.items()}
 out = sys.argv[1]
-for name, sets in (("cavity_re100", ["mesh.params.size=0.1", "mesh.params.wall_size=0.05",
-                                     "time.dt=0.02"]),
+for name, sets in (("dfg_2d2", ["mesh.params={size = 0.05, cylinder_size = 0.02, wake_size = 0.05}",
+                                "time.dt=0.02"]),
                    ("dfg_3d1z", ["mesh.params={size = 0.1, cylinder_size = 0.04, wake_size = 0.06}",
                                  "time.dt=0.05"])):
     case = load_case(f"{sys.argv[2]}/cases/{name}.toml", sets + ["output.every=2"])
