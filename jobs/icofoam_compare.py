@@ -5,6 +5,9 @@
     .venv/bin/python jobs/icofoam_compare.py cases/dfg_3d1z.toml --ranks 2 --end 4 \
         --set forces.average_from=3.0 --non-orth 1
     .venv/bin/python jobs/icofoam_compare.py cases/cavity3d_re100.toml --ranks 2 --dt 0.005 --non-orth 1
+    .venv/bin/python jobs/verify.py ethier_steinman --hs 0.0625 --cfl 2 --out results/es
+    .venv/bin/python jobs/icofoam_compare.py results/es/ethier_steinman_h0.0625_cfl2/case.in.toml \
+        --ranks 2 --exact ethier_steinman --dt 0.005
 
 OpenFOAM: Debian's package (`sudo apt-get install openfoam`, OpenFOAM v1912); without it the
 script says so and exits with status 0.
@@ -15,7 +18,8 @@ What it does
    triangles (front and back patches `empty`); the other patches are named as the gmsh
    physical groups; `checkMesh` must pass.
 2. Boundary and initial conditions come from the case file: a velocity boundary is fixedValue
-   (the expression evaluated at the face centres; time-dependent ones are not supported), a
+   (the expression evaluated at the face centres; a time-dependent one is sampled there at
+   MAPPED_SAMPLES + 1 times and interpolated in time, timeVaryingMappedFixedValue), a
    pressure boundary is fixedValue p (kinematic, p / rho) with zeroGradient U.
 3. icoFoam as the paper ran it: Euler in time, Gauss linear, 2 PISO correctors
    (--non-orth non-orthogonal correctors: 0 for 2D prisms, 1 for tetrahedra), tolerance 1e-6
@@ -29,7 +33,8 @@ What it does
    window and smoothing) and are printed side by side against the case's reference values, with
    the wall time per simulated second and the speed ratio; steady cases also get Delta p and
    the time from which c_D and Delta p stay within --settle of their final means.  A case
-   without forces (the lid-driven cube) compares the final velocity fields cell by cell.
+   without forces (the lid-driven cube) compares the final velocity fields cell by cell; with
+   --exact (a case written by jobs/verify.py) both against the exact solution.
    Written to --out: compare.json and compare.md, and the OpenFOAM case in foam/.
 """
 import argparse
@@ -171,6 +176,12 @@ def foam_case(case, gm, out, dt, end, ranks, non_orth=0):
     patches = polymesh(gm, dz, out)
     rho, mu = case["fluid"]["density"], case["fluid"]["viscosity"]
     kinds, U_bc, p_bc = {}, [], []
+    velocity = [(n, case["boundary"][n]["velocity"], gm.points[f].mean(axis=1), face_vectors(gm, f, dz))
+                for n, _, _, f in patches if n != "frontAndBack" and "velocity" in case["boundary"][n]]
+    mapped = {}
+    if any(isinstance(e, str) and "t" in variables(e) for _, ex, _, _ in velocity for e in ex):
+        mapped = mapped_velocities(out, velocity, end, dz, balance=len(velocity) == sum(
+            n != "frontAndBack" for n, _, _, _ in patches))
     for name, _, nf, facets in patches:
         if name == "frontAndBack":
             U_bc.append(f"    {name} {{ type empty; }}")
@@ -179,14 +190,14 @@ def foam_case(case, gm, out, dt, end, ranks, non_orth=0):
         bc = case["boundary"][name]
         mid = gm.points[facets].mean(axis=1)
         if "velocity" in bc:
-            for e in bc["velocity"]:
-                if isinstance(e, str) and "t" in variables(e):
-                    sys.exit(f"boundary {name}: a time-dependent velocity is not supported here")
             v = np.stack([evaluate_at(e, mid, 0.0) for e in bc["velocity"]], axis=1)
             wall = not v.any()
             kinds[name] = "wall" if wall else "patch"
-            val = "uniform (0 0 0)" if wall else vec_list(vectors(v))
-            U_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value {val};\n    }}")
+            if name in mapped:
+                U_bc.append(mapped[name])
+            else:
+                val = "uniform (0 0 0)" if wall else vec_list(vectors(v))
+                U_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value {val};\n    }}")
             p_bc.append(f"    {name} {{ type zeroGradient; }}")
         else:
             kinds[name] = "patch"
@@ -237,6 +248,53 @@ PISO { nCorrectors 2; nNonOrthogonalCorrectors NONORTH; pRefCell 0; pRefValue 0;
     write(os.path.join(out, "system", "decomposeParDict"), "dictionary", "decomposeParDict",
           f"numberOfSubdomains {ranks};\nmethod simple;\n"
           f"simpleCoeffs {{ n ({ranks} 1 1); delta 0.001; }}\n")
+
+
+# a time-dependent velocity boundary is sampled at this many times over the run, at the face
+# centres, and interpolated linearly in time by OpenFOAM (timeVaryingMappedFixedValue)
+MAPPED_SAMPLES = 100
+
+
+def face_vectors(gm, facets, dz):
+    """Outward area vectors (n, 3) of boundary facets (polymesh's orientation; 2D: the extruded
+    quadrilaterals)."""
+    if gm.dim == 3:
+        p = gm.points[facets]
+        return 0.5 * np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    a, b = (np.c_[gm.points[facets[:, k]], np.zeros(len(facets))] for k in (0, 1))
+    up = np.array([0.0, 0.0, dz])
+    return 0.5 * np.cross(b + up - a, a + up - b)
+
+
+def mapped_velocities(out, patches, end, dz, balance):
+    """The U entries of the velocity boundaries [(name, exprs, mid, S)] when one of them depends
+    on t: their values at the face centres mid (2D: z = dz / 2) at MAPPED_SAMPLES + 1 times in
+    [0, end], in constant/boundaryData/<name> (timeVaryingMappedFixedValue).  With `balance`
+    (no pressure boundary: icoFoam then needs the boundary fluxes to cancel, and the face-centre
+    values of a divergence-free field cancel only to the mesh's accuracy) every sample loses the
+    net flux, spread over the faces along their normals (S: the faces' area vectors)."""
+    from pfem2mpi.expr import evaluate_at
+
+    def raw(path, v):                  # a bare list: these files have no FoamFile header
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write(vec_list(v).split(" ", 2)[2] + "\n")
+    area = sum(float(np.linalg.norm(S, axis=1).sum()) for _, _, _, S in patches)
+    for name, _, mid, _ in patches:
+        pts = np.column_stack([mid, np.full(len(mid), 0.5 * dz)]) if mid.shape[1] == 2 else mid
+        raw(os.path.join(out, "constant", "boundaryData", name, "points"), pts)
+    for t in np.linspace(0.0, end, MAPPED_SAMPLES + 1):
+        vals = [vectors(np.stack([evaluate_at(e, mid, t) for e in exprs], axis=1))
+                for _, exprs, mid, _ in patches]
+        if balance:
+            flux = sum(float((v * S).sum()) for v, (_, _, _, S) in zip(vals, patches))
+            vals = [v - (flux / area) * S / np.linalg.norm(S, axis=1)[:, None]
+                    for v, (_, _, _, S) in zip(vals, patches)]
+        for v, (name, _, _, _) in zip(vals, patches):
+            raw(os.path.join(out, "constant", "boundaryData", name, f"{t:.10g}", "U"), v)
+    return {name: (f"    {name}\n    {{\n        type timeVaryingMappedFixedValue;\n"
+                   f"        mapMethod nearest;\n        offset (0 0 0);\n        setAverage off;\n    }}")
+            for name, _, _, _ in patches}
 
 
 def function_objects(case, d, dz):
@@ -367,6 +425,9 @@ def main():
     ap.add_argument("--pfem2", default=None, help="an existing pfem2mpi run directory to compare")
     ap.add_argument("--set", action="append", default=[], help="case overrides (both codes)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--exact", default=None,
+                    help="a solution of jobs/verify.py (the case written by it): both codes' final "
+                         "velocity against it (relative L2 over the cells)")
     ap.add_argument("--reuse-foam", action="store_true",
                     help="keep the icoFoam run already in --out (compare a new pfem2mpi run)")
     a = ap.parse_args()
@@ -459,6 +520,8 @@ def main():
         pp = np.genfromtxt(os.path.join(pdir, "pressure.csv"), delimiter=",", names=True)
         result["pfem2mpi"]["delta_p"] = dict(ps["delta_p"], settled=settled(
             pp["time"], pp["dp"], fc["average_from"], a.settle))
+    if a.exact:
+        result["exact"] = exact_errors(a.exact, gm, fdir, pdir, a.ranks, case)
     result["speed_ratio"] = (result["icoFoam"]["seconds_per_simulated_second"]
                              / result["pfem2mpi"]["seconds_per_simulated_second"])
     with open(os.path.join(out, "compare.json"), "w") as f:
@@ -468,6 +531,32 @@ def main():
         f.write(md + "\n")
     print(md)
     return 0
+
+
+def exact_errors(name, gm, fdir, pdir, ranks, case):
+    """Relative L2 velocity error of both codes' final fields against jobs/verify.py's exact
+    solution `name`, over the cells (volume weights, at the centroids: pfem2mpi's P1 value there
+    is the mean of the vertices'); pfem2mpi's nodal error (verify.errors) too."""
+    from pfem2mpi import simplex
+    from pfem2mpi.expr import evaluate_at
+    from pfem2mpi.io import read_fields
+    sys.path.insert(0, os.path.join(ROOT, "jobs"))
+    import verify
+    sol = verify.SOLUTIONS[name]
+    d = gm.dim
+    cc = gm.points[gm.cells].mean(axis=1)
+    w = np.abs(simplex.signed_measure(gm.points[gm.cells]))
+
+    def l2(u, t):
+        ue = np.stack([evaluate_at(e, cc, t) for e in sol["vel"]], axis=1)
+        return float(np.sqrt((w * ((u - ue) ** 2).sum(1)).sum() / (w * (ue ** 2).sum(1)).sum()))
+
+    uf, tf = foam_velocity(fdir, ranks)
+    pf = read_fields(pdir)
+    nodal = verify.errors(sol, pf, case["mesh"]["params"]["size"])
+    return {"solution": name, "time": [pf["time"], tf],
+            "l2_cells": [l2(pf["velocity"][gm.cells].mean(axis=1), pf["time"]), l2(uf[:, :d], tf)],
+            "l2_nodes_pfem2mpi": nodal["l2"]}
 
 
 def settled(t, v, t_from, tol):
@@ -519,6 +608,11 @@ def table(r, bodies):
                   f"| mean CFL / Courant settled at t | | {f['settled'][0]:g} | {f['settled'][1]:g} |",
                   "", f"velocity difference pfem2mpi - icoFoam over the cells (volume-weighted rms, "
                       f"max) / U: {f['velocity_difference_rms']:.4f}, {f['velocity_difference_max']:.4f}"]
+    if "exact" in r:
+        e = r["exact"]
+        lines.insert(lines.index("|---|---|---|---|") + 4,
+                     f"| L2 velocity error against {e['solution']} at t = {e['time'][0]:g} (cells) | | "
+                     f"{e['l2_cells'][0]:.3e} (nodes {e['l2_nodes_pfem2mpi']:.3e}) | {e['l2_cells'][1]:.3e} |")
     lines += ["", f"speed ratio (icoFoam time / pfem2mpi time per simulated second): "
                   f"{r['speed_ratio']:.2f}"]
     return "\n".join(lines)
