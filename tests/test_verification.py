@@ -95,28 +95,38 @@ def test_flow_through_velocity_boundaries_agrees_across_rank_counts(tmp_path):
     where the fluid entered, particles held where it leaves, the trapezoidal halves of the
     blend), and the fields agree to round-off (the rank-agreement tests of test_mpi.py use
     DFG, whose only crossed velocity boundary is the inlet)."""
+    runs = _on_1_2_3_ranks(tmp_path, "kovasznay", 0.05, 20)
+    sa = runs[1][1]
+    assert 4.5 < sa["cfl_max"] < 5.5                     # measured 4.93
+    assert sa["empty_node_projections"] > 100            # the band at the inflow: measured 1660
+
+
+def _on_1_2_3_ranks(tmp_path, name, h, steps):
+    """`steps` steps of solution `name` on mesh size h at dt = 4 h / U_max on 1, 2 and 3 ranks:
+    {ranks: (fields, summary)}, after checking that the fields agree to round-off (measured
+    1e-15 and 3e-14 for velocity and pressure) and the particles and empty nodes are the same."""
     import numpy as np
     from conftest import mpirun
     from pfem2mpi.io import read_fields
-    sol = verify.SOLUTIONS["kovasznay"]
-    case = tmp_path / "kovasznay.toml"
-    case.write_text(verify.case_text(sol, 0.05, 4.0 * 0.05 / sol["umax"]))
+    sol = verify.SOLUTIONS[name]
+    case = tmp_path / f"{name}.toml"
+    case.write_text(verify.case_text(sol, h, 4.0 * h / sol["umax"]))
     env = {"PFEM2MPI_CACHE": str(tmp_path / "cache")}
     runs = {}
     for n in (1, 2, 3):
         d = tmp_path / f"n{n}"
-        r = mpirun(n, [str(case), "--out", str(d), "--steps", "20", "--quiet"], env=env)
+        r = mpirun(n, [str(case), "--out", str(d), "--steps", str(steps), "--quiet"], env=env)
         assert r.returncode == 0, r.stderr[-3000:]
         runs[n] = (read_fields(d), json.loads((d / "summary.json").read_text()))
     a, sa = runs[1]
-    assert a["step"] == 20 and 4.5 < sa["cfl_max"] < 5.5  # measured 4.93
-    assert sa["empty_node_projections"] > 100            # the band at the inflow: measured 1660
+    assert a["step"] == steps
     for n in (2, 3):
         b, sb = runs[n]
         for k in ("velocity", "pressure"):
-            assert np.abs(a[k] - b[k]).max() <= 1e-10 * np.abs(a[k]).max(), (n, k)  # 1e-15, 3e-14
+            assert np.abs(a[k] - b[k]).max() <= 1e-10 * np.abs(a[k]).max(), (n, k)
         assert sb["particles"] == sa["particles"]
         assert sb["empty_node_projections"] == sa["empty_node_projections"]
+    return runs
 
 
 @pytest.fixture(scope="module")
@@ -148,27 +158,10 @@ def test_3d_flow_through_velocity_boundaries_agrees_across_rank_counts(tmp_path)
     partition (backtrack.py): before, a path that left the rank's cells kept the fallback
     dt a^n and the 2-rank fields differed from the 1-rank ones by up to 0.6 (1 path of 199
     in the first step; measured now: 2 / 9 paths handed on, none lost)."""
-    import numpy as np
-    from conftest import mpirun
-    from pfem2mpi.io import read_fields
-    sol = verify.SOLUTIONS["ethier_steinman"]
-    case = tmp_path / "es.toml"
-    case.write_text(verify.case_text(sol, 0.25, 4.0 * 0.25 / sol["umax"]))
-    env = {"PFEM2MPI_CACHE": str(tmp_path / "cache")}
-    runs = {}
-    for n in (1, 2, 3):
-        d = tmp_path / f"n{n}"
-        r = mpirun(n, [str(case), "--out", str(d), "--steps", "6", "--quiet"], env=env)
-        assert r.returncode == 0, r.stderr[-3000:]
-        runs[n] = (read_fields(d), json.loads((d / "summary.json").read_text()))
-    a, sa = runs[1]
-    assert a["step"] == 6 and 4.3 < sa["cfl_max"] < 5.3
-    assert sa["empty_node_projections"] > 10
+    runs = _on_1_2_3_ranks(tmp_path, "ethier_steinman", 0.25, 6)
+    sa = runs[1][1]
+    assert 4.3 < sa["cfl_max"] < 5.3 and sa["empty_node_projections"] > 10   # 4.5, 1053
     assert sa["empty_node_paths_handed_on"] == 0
     for n in (2, 3):
-        b, sb = runs[n]
-        for k in ("velocity", "pressure"):
-            assert np.abs(a[k] - b[k]).max() <= 1e-10 * np.abs(a[k]).max(), (n, k)
-        assert sb["particles"] == sa["particles"]
-        assert sb["empty_node_projections"] == sa["empty_node_projections"]
+        sb = runs[n][1]
         assert sb["empty_node_paths_handed_on"] > 0 and sb["empty_node_backtracks_failed"] == 0
