@@ -214,6 +214,9 @@ CASES_3D = {
                "walls": 4 * 2.5 * 0.41 - 2 * math.pi * 0.05**2,
                "cylinder": math.pi * 0.1 * 0.41}, DFG3D_VOLUME),
     "cavity3d": ({"size": 0.035}, {"lid": 1.0, "walls": 5.0}, 1.0),
+    # the Ethier-Steinman box of jobs/verify.py: six named faces of [-1, 1]^3
+    "box": ({"size": 0.07, "x0": -1.0, "y0": -1.0, "z0": -1.0},
+            {n: 4.0 for n in ("left", "right", "bottom", "top", "back", "front")}, 8.0),
 }
 
 
@@ -474,3 +477,11 @@ def test_dfg3d_extruded_in_layers(tmp_path, monkeypatch):
         geometry.generate("dfg3d", {"layers": 2.5}, str(tmp_path / "x.msh"))
     with pytest.raises(ValueError, match=r"'layer_ratio' must be a number >= 1, got 0\.5"):
         geometry.generate("dfg3d", {"layers": 3, "layer_ratio": 0.5}, str(tmp_path / "x.msh"))
+
+
+def test_box_faces_are_named_by_their_planes(mesh_3d):
+    """left / right at x = x0 / x1, bottom / top at y, back / front at z."""
+    _, _, (_, _, _, xyz, faces, _) = mesh_3d("box")
+    for name, axis, value in (("left", 0, -1), ("right", 0, 1), ("bottom", 1, -1), ("top", 1, 1),
+                              ("back", 2, -1), ("front", 2, 1)):
+        assert np.abs(xyz[faces[name], axis] - value).max() < 1e-12, name
