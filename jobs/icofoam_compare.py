@@ -178,10 +178,11 @@ def foam_case(case, gm, out, dt, end, ranks, non_orth=0):
     kinds, U_bc, p_bc = {}, [], []
     velocity = [(n, case["boundary"][n]["velocity"], gm.points[f].mean(axis=1), face_vectors(gm, f, dz))
                 for n, _, _, f in patches if n != "frontAndBack" and "velocity" in case["boundary"][n]]
+    balance = len(velocity) == sum(n != "frontAndBack" for n, _, _, _ in patches)
     mapped = {}
     if any(isinstance(e, str) and "t" in variables(e) for _, ex, _, _ in velocity for e in ex):
-        mapped = mapped_velocities(out, velocity, end, dz, balance=len(velocity) == sum(
-            n != "frontAndBack" for n, _, _, _ in patches))
+        mapped = mapped_velocities(out, velocity, end, dz, balance)
+    steady = dict(zip([n for n, _, _, _ in velocity], velocity_values(velocity, 0.0, balance)))
     for name, _, nf, facets in patches:
         if name == "frontAndBack":
             U_bc.append(f"    {name} {{ type empty; }}")
@@ -190,13 +191,13 @@ def foam_case(case, gm, out, dt, end, ranks, non_orth=0):
         bc = case["boundary"][name]
         mid = gm.points[facets].mean(axis=1)
         if "velocity" in bc:
-            v = np.stack([evaluate_at(e, mid, 0.0) for e in bc["velocity"]], axis=1)
-            wall = not v.any()
+            v = steady[name]
+            wall = not v.any() and name not in mapped
             kinds[name] = "wall" if wall else "patch"
             if name in mapped:
                 U_bc.append(mapped[name])
             else:
-                val = "uniform (0 0 0)" if wall else vec_list(vectors(v))
+                val = "uniform (0 0 0)" if wall else vec_list(v)
                 U_bc.append(f"    {name}\n    {{\n        type fixedValue;\n        value {val};\n    }}")
             p_bc.append(f"    {name} {{ type zeroGradient; }}")
         else:
@@ -266,31 +267,41 @@ def face_vectors(gm, facets, dz):
     return 0.5 * np.cross(b + up - a, a + up - b)
 
 
+def velocity_values(patches, t, balance):
+    """The velocity boundaries' values [(n, 3) per patch] at the face centres at time t, for
+    the velocity boundaries [(name, exprs, mid, S)] (S: the faces' outward area vectors).  With
+    `balance` (no pressure boundary: icoFoam then needs the boundary fluxes to cancel, and the
+    face-centre values of a divergence-free field cancel only to the mesh's accuracy) the net
+    flux is taken off the faces that carry flow (walls and tangential lids keep their values),
+    in proportion to their areas, along their normals."""
+    from pfem2mpi.expr import evaluate_at
+    vals = [vectors(np.stack([evaluate_at(e, mid, t) for e in exprs], axis=1))
+            for _, exprs, mid, _ in patches]
+    if not balance:
+        return vals
+    normal = [S / np.linalg.norm(S, axis=1)[:, None] for _, _, _, S in patches]
+    vmax = max(float(np.abs(v).max()) for v in vals)
+    crossed = [np.abs((v * n).sum(axis=1)) > 1e-9 * vmax for v, n in zip(vals, normal)]
+    flux = sum(float((v * S).sum()) for v, (_, _, _, S) in zip(vals, patches))
+    area = sum(float(np.linalg.norm(S[c], axis=1).sum()) for c, (_, _, _, S) in zip(crossed, patches))
+    if area == 0.0:
+        return vals
+    return [v - (flux / area) * n * c[:, None] for v, n, c in zip(vals, normal, crossed)]
+
+
 def mapped_velocities(out, patches, end, dz, balance):
     """The U entries of the velocity boundaries [(name, exprs, mid, S)] when one of them depends
     on t: their values at the face centres mid (2D: z = dz / 2) at MAPPED_SAMPLES + 1 times in
-    [0, end], in constant/boundaryData/<name> (timeVaryingMappedFixedValue).  With `balance`
-    (no pressure boundary: icoFoam then needs the boundary fluxes to cancel, and the face-centre
-    values of a divergence-free field cancel only to the mesh's accuracy) every sample loses the
-    net flux, spread over the faces along their normals (S: the faces' area vectors)."""
-    from pfem2mpi.expr import evaluate_at
-
+    [0, end] (velocity_values), in constant/boundaryData/<name> (timeVaryingMappedFixedValue)."""
     def raw(path, v):                  # a bare list: these files have no FoamFile header
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "w") as f:
             f.write(vec_list(v).split(" ", 2)[2] + "\n")
-    area = sum(float(np.linalg.norm(S, axis=1).sum()) for _, _, _, S in patches)
     for name, _, mid, _ in patches:
         pts = np.column_stack([mid, np.full(len(mid), 0.5 * dz)]) if mid.shape[1] == 2 else mid
         raw(os.path.join(out, "constant", "boundaryData", name, "points"), pts)
     for t in np.linspace(0.0, end, MAPPED_SAMPLES + 1):
-        vals = [vectors(np.stack([evaluate_at(e, mid, t) for e in exprs], axis=1))
-                for _, exprs, mid, _ in patches]
-        if balance:
-            flux = sum(float((v * S).sum()) for v, (_, _, _, S) in zip(vals, patches))
-            vals = [v - (flux / area) * S / np.linalg.norm(S, axis=1)[:, None]
-                    for v, (_, _, _, S) in zip(vals, patches)]
-        for v, (name, _, _, _) in zip(vals, patches):
+        for v, (name, _, _, _) in zip(velocity_values(patches, t, balance), patches):
             raw(os.path.join(out, "constant", "boundaryData", name, f"{t:.10g}", "U"), v)
     return {name: (f"    {name}\n    {{\n        type timeVaryingMappedFixedValue;\n"
                    f"        mapMethod nearest;\n        offset (0 0 0);\n        setAverage off;\n    }}")

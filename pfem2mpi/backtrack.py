@@ -4,14 +4,18 @@ the increment a virtual particle arriving there would bring, traced back along t
 that cell's owner with its state at the start of the sub-step, as the particles are (migration.py),
 hop after hop, and its value goes back to the node's rank at the end: the value is the same on
 any number of ranks.  Only a sub-step longer than the ghost layer ends a path early (the node
-keeps its fallback, counted in summary.json `empty_node_backtracks_failed`)."""
+keeps its fallback, counted in summary.json `empty_node_backtracks_failed`): a sub-step is
+sized at the node, by its speed and cells (at most max_substeps of them), so a path that runs
+into much faster flow, or a run near substep_courant = 1 or above max CFL of about
+4 x max_substeps x substep_courant, can take such a sub-step; the particles' kernel has the
+same limit (`halo_overruns`)."""
 import numpy as np
 from mpi4py import MPI
 
 from . import particles as P
 from .parallel import RunError, exchange, records
 
-MAX_ROUNDS = 1000
+MAX_ROUNDS = 1000      # at least: every hop but the last takes a sub-step (max_substeps + 2)
 
 
 def _wire(paths, rows, mesh):
@@ -25,8 +29,9 @@ def _wire(paths, rows, mesh):
 def trace(mesh, local_cell, nodes, node_cell, V, A, A_time, dt, courant, max_sub, node_h,
           edge_kind, out):
     """Set out[i] for the owned nodes `nodes` to their paths' values (out keeps its value where a
-    path ended early); returns (paths that ended early here, paths this rank handed on).  A
-    collective: every rank calls it, with or without nodes.  local_cell maps mesh cell ids to local cells
+    path ended early); returns (paths that ended early here, hand-overs from this rank: a path
+    that crosses two ranks counts twice).  A collective: every rank calls it, with or without
+    nodes.  local_cell maps mesh cell ids to local cells
     (migration.Migrator.local_cell)."""
     comm, d = mesh.comm, mesh.dim
     geo = (mesh.points, mesh.cells, mesh.bary, mesh.nbr, edge_kind, mesh.n_own_cells)
@@ -36,7 +41,8 @@ def trace(mesh, local_cell, nodes, node_cell, V, A, A_time, dt, courant, max_sub
     paths["node"] = np.asarray(nodes, dtype=np.int64)
     paths["origin"] = np.full(len(nodes), comm.rank, dtype=np.int32)
     values, gone, sent, crossed = [], 0, 0, False
-    for _ in range(MAX_ROUNDS):
+    rounds = max(MAX_ROUNDS, max_sub + 2)
+    for _ in range(rounds):
         P.backtrack_paths(paths, V, A, A_time, dt, *geo)
         st = paths["status"]
         done = st == P.DONE
@@ -58,7 +64,7 @@ def trace(mesh, local_cell, nodes, node_cell, V, A, A_time, dt, courant, max_sub
         paths["node"], paths["origin"] = got["node"], got["origin"]
         paths["status"][:] = P.ACTIVE
     else:
-        raise RunError(f"the back-traced paths of stage III did not settle after {MAX_ROUNDS} rounds")
+        raise RunError(f"the back-traced paths of stage III did not settle after {rounds} rounds")
     done = np.concatenate(values)
     # (every rank knows whether any path crossed: no exchange in the usual step where none did)
     back = exchange(comm, done["origin"], done) if crossed else done

@@ -464,7 +464,7 @@ def _advect(x, v, cell, nsub, ntot, dt, status, VA, V, A_time, points, cells, ba
             px[a] = x[p, a]
             pv[a] = v[p, a]
         n_left = nsub[p]
-        hs = dt / ntot[p]
+        hs = dt / max(ntot[p], 1)      # (ntot = 0 only in a state no step has begun)
         if st == UNLOCATED:
             r, c = _walk(c, px, bary, nbr, edge_kind, lam, D)
             if r == HIT_OPEN:
@@ -666,7 +666,7 @@ def _advect_tri(x, v, cell, nsub, ntot, dt, status, VA, V, A_time, points, cells
         px, py = x[p, 0], x[p, 1]
         vx, vy = v[p, 0], v[p, 1]
         n_left = nsub[p]
-        hs = dt / ntot[p]
+        hs = dt / max(ntot[p], 1)      # (ntot = 0 only in a state no step has begun)
         if st == UNLOCATED:
             r, c, l0, l1, l2 = _walk_tri(c, px, py, bary, nbr, edge_kind)
             if r == HIT_OPEN:

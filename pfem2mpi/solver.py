@@ -273,7 +273,7 @@ class Counters:
     overruns: int = 0
     empty_nodes: int = 0
     backtrack_failed: int = 0
-    backtrack_sent: int = 0      # paths of empty nodes handed to another rank (this run's)
+    backtrack_sent: int = 0      # hand-overs of empty nodes' paths to another rank (this run's)
     cfl_max: float = 0.0
     solves: int = 0          # this run's solves of each constant system, and their iterations
     iterations: dict = field(default_factory=lambda: {"vel_": 0, "p_": 0})
