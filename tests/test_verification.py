@@ -20,11 +20,16 @@ sys.path.insert(0, os.path.join(ROOT, "jobs"))
 import verify  # noqa: E402
 
 
+def _at_cfl_2(tmp_path_factory, name, hs):
+    """{h: row} of solution `name` at dt = 2 h / U_max on 2 ranks."""
+    out = str(tmp_path_factory.mktemp(name))
+    env = {"PFEM2MPI_CACHE": os.path.join(out, "cache")}
+    return {h: verify.run_one(name, h, 2.0, 2, out, [], env) for h in hs}
+
+
 @pytest.fixture(scope="module")
 def kovasznay(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("verify"))
-    env = {"PFEM2MPI_CACHE": os.path.join(out, "cache")}
-    return {h: verify.run_one("kovasznay", h, 2.0, 2, out, [], env) for h in (0.1, 0.05)}
+    return _at_cfl_2(tmp_path_factory, "kovasznay", (0.1, 0.05))
 
 
 @pytest.mark.mpi
@@ -131,9 +136,7 @@ def _on_1_2_3_ranks(tmp_path, name, h, steps):
 
 @pytest.fixture(scope="module")
 def ethier_steinman(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("verify_es"))
-    env = {"PFEM2MPI_CACHE": os.path.join(out, "cache")}
-    return {h: verify.run_one("ethier_steinman", h, 2.0, 2, out, [], env) for h in (0.25, 0.125)}
+    return _at_cfl_2(tmp_path_factory, "ethier_steinman", (0.25, 0.125))
 
 
 @pytest.mark.mpi
