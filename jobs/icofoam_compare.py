@@ -7,7 +7,7 @@
     .venv/bin/python jobs/icofoam_compare.py cases/cavity3d_re100.toml --ranks 2 --dt 0.005 --non-orth 1
     .venv/bin/python jobs/verify.py ethier_steinman --hs 0.0625 --cfl 2 --out results/es
     .venv/bin/python jobs/icofoam_compare.py results/es/ethier_steinman_h0.0625_cfl2/case.in.toml \
-        --ranks 2 --exact ethier_steinman --dt 0.005
+        --ranks 2 --exact ethier_steinman --dt 0.0013
 
 OpenFOAM: Debian's package (`sudo apt-get install openfoam`, OpenFOAM v1912); without it the
 script says so and exits with status 0.
@@ -90,9 +90,13 @@ def write(path, cls, obj, body):
         f.write(HEADER.format(cls=cls, obj=obj) + body)
 
 
+def vec_rows(v):
+    """A bare OpenFOAM list of vectors: the count, then one (x y z) a line."""
+    return f"{len(v)}\n(\n" + "\n".join(f"({a:.12g} {b:.12g} {c:.12g})" for a, b, c in v) + "\n)"
+
+
 def vec_list(v):
-    return f"nonuniform List<vector> {len(v)}\n(\n" + "\n".join(
-        f"({a:.12g} {b:.12g} {c:.12g})" for a, b, c in v) + "\n)"
+    return "nonuniform List<vector> " + vec_rows(v)
 
 
 def scalar_list(v):
@@ -296,7 +300,7 @@ def mapped_velocities(out, patches, end, dz, balance):
     def raw(path, v):                  # a bare list: these files have no FoamFile header
         os.makedirs(os.path.dirname(path), exist_ok=True)
         with open(path, "w") as f:
-            f.write(vec_list(v).split(" ", 2)[2] + "\n")
+            f.write(vec_rows(v) + "\n")
     for name, _, mid, _ in patches:
         pts = np.column_stack([mid, np.full(len(mid), 0.5 * dz)]) if mid.shape[1] == 2 else mid
         raw(os.path.join(out, "constant", "boundaryData", name, "points"), pts)

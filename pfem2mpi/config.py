@@ -11,6 +11,9 @@ import tomllib
 
 from .expr import ExpressionError, allowed, parse
 
+# the most sub-steps a particle may take in a step: its counters are 16-bit (particles.FIELDS)
+MAX_SUBSTEPS = 32767
+
 
 class CaseError(ValueError):
     """A problem with the case file: the message names the file, key and value."""
@@ -219,9 +222,9 @@ def validate(raw, source="<case>"):
     if not p["min_per_subelement"] <= p["initial_per_subelement"] <= p["max_per_subelement"]:
         raise CaseError(f"{source}: particles.initial_per_subelement = {p['initial_per_subelement']}"
                         f" must lie between min and max per sub-element")
-    if not 1 <= p["max_substeps"] <= 32767:
+    if not 1 <= p["max_substeps"] <= MAX_SUBSTEPS:
         raise CaseError(f"{source}: particles.max_substeps = {p['max_substeps']}: must be between "
-                        f"1 and 32767 (the particles count their sub-steps in 16 bits)")
+                        f"1 and {MAX_SUBSTEPS} (the particles count their sub-steps in 16 bits)")
     if not 0 <= p["pic_fraction"] <= 1:
         raise CaseError(f"{source}: particles.pic_fraction = {p['pic_fraction']}: must be in [0, 1]")
     for k in ("output.every", "checkpoint.every"):

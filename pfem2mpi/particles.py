@@ -19,6 +19,8 @@ from typing import NamedTuple, Optional
 import numpy as np
 from numba import njit
 
+from .config import MAX_SUBSTEPS
+
 # particle status during streamline integration and migration (GONE: sent to another rank,
 # removed after the last migration round)
 ACTIVE, DONE, MIGRATE, UNLOCATED, OUTFLOW, GONE = 0, 1, 2, 3, 4, 5
@@ -45,7 +47,6 @@ VEC = -1   # FIELDS width of the (n, d) fields
 FIELDS = {"x": (np.float64, VEC), "v": (np.float64, VEC), "pid": (np.int64, 0),
           "cell": (np.int32, 0), "nsub": (np.int16, 0), "ntot": (np.int16, 0),
           "status": (np.int8, 0)}
-MAX_SUBSTEPS = np.iinfo(np.int16).max
 # the fields a checkpoint stores (checkpoint.write; the cell as its mesh id): nsub, ntot and
 # status are set again by every step.  The last good step's copy (State.snapshot) keeps the same.
 CHECKPOINT_FIELDS = ("x", "v", "pid", "cell")

@@ -519,8 +519,8 @@ class Solver:
 
             def integrate(pp):
                 t0 = time.perf_counter()
-                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.ntot, dt,
-                                       pp.status, Vs, As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
+                taken, over = P.advect(pp.x, pp.v, pp.cell, pp.nsub, pp.ntot, dt, pp.status,
+                                       Vs, As, mesh.points, mesh.cells, mesh.bary, mesh.nbr,
                                        self.bc.edge_kind, mesh.n_own_cells, A_time=self.A_time,
                                        forms=forms)
                 self.counters.kernel_seconds += time.perf_counter() - t0

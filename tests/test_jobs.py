@@ -149,6 +149,29 @@ def test_icofoam_polymesh_is_closed_and_oriented(mesh_dir, tmp_path, monkeypatch
     scale = np.abs(S).max()
     assert np.abs(closure).max() < 1e-12 * scale
     assert (np.einsum("fa,fa->f", S, fc - centre[own]) > 0).all()
+    # the boundary faces' area vectors the flux balance uses are the polyMesh faces' own
+    for name, start, nf, fac in patches:
+        if fac is not None:
+            got = icofoam_compare.face_vectors(gm, fac, dz)
+            assert np.abs(got - S[start:start + nf]).max() < 1e-12 * scale, name
+
+
+def test_icofoam_boundary_flux_balance_by_hand(monkeypatch):
+    """velocity_values(balance=True): the net flux through the boundary (3 out, 2 in: 1 over an
+    area of 4 that carries flow) is taken off along the normals of the faces that carry flow
+    (0.25 each), a wall keeps its zero; without balance the values are as given."""
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "jobs"))
+    import icofoam_compare
+    patches = [("out", [1.0, 0.0, 0.0], np.zeros((2, 3)), np.array([[1.0, 0, 0], [2.0, 0, 0]])),
+               ("in", [2.0, 0.0, 0.0], np.zeros((1, 3)), np.array([[-1.0, 0, 0]])),
+               ("wall", [0.0, 0.0, 0.0], np.zeros((1, 3)), np.array([[0.0, 3.0, 0]]))]
+    out, inl, wall = icofoam_compare.velocity_values(patches, 0.0, balance=True)
+    assert np.allclose(out, [[0.75, 0, 0], [0.75, 0, 0]]) and np.allclose(inl, [[2.25, 0, 0]])
+    assert not wall.any()
+    flux = sum(float((v * S).sum()) for v, (_, _, _, S) in zip((out, inl, wall), patches))
+    assert abs(flux) < 1e-15
+    raw = icofoam_compare.velocity_values(patches, 0.0, balance=False)
+    assert np.array_equal(raw[0], [[1.0, 0, 0], [1.0, 0, 0]])
 
 
 @pytest.mark.mpi

@@ -488,7 +488,8 @@ def test_particle_fields_are_compact():
         assert wire(d).itemsize == msg
     p = P.Particles(3, cell=np.array([0, 2 ** 31 - 1, 5], dtype=np.int64))
     assert p.cell.dtype == np.int32 and p.cell[1] == 2 ** 31 - 1 and p.status.dtype == np.int8
-    assert p.nsub.dtype == p.ntot.dtype == np.int16 and P.MAX_SUBSTEPS == 32767
+    assert p.nsub.dtype == p.ntot.dtype == np.int16
+    assert P.MAX_SUBSTEPS == np.iinfo(P.FIELDS["nsub"][0]).max    # config's bound fits the counters
 
 
 def test_cell_forms_are_the_p1_interpolant():

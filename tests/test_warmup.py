@@ -1,9 +1,9 @@
 """The warm-up compiles every kernel signature a run uses: after _warmup.run(2) and run(3), a 2D
 and a 3D run on two ranks (with migration, reseeding, nodes traced back from an inlet, output, a
-checkpoint and a restart from it) compile nothing more.  A kernel compiled inside a run would be compiled by every rank at once
-(numba's on-disk cache written concurrently) and inside the timings; the kernels are typed by the
-dtypes and layouts of their arrays, so a field or mesh array whose dtype changes must change in
-the warm-up too."""
+checkpoint and a restart from it) compile nothing more.  A kernel compiled inside a run would be
+compiled by every rank at once (numba's on-disk cache written concurrently) and inside the
+timings; the kernels are typed by the dtypes and layouts of their arrays, so a field or mesh
+array whose dtype changes must change in the warm-up too."""
 import json
 import os
 
