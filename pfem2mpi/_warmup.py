@@ -36,7 +36,7 @@ def run(dim=2):
     fit(mom, V, np.empty_like(V), 1e-3)
     nodes = np.arange(4)
     P.backtrack(nodes, np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, m.points, m.cells, m.bary,
-                m.nbr, kind, np.ones(4), np.zeros((4, 2)))
+                m.h, m.nbr, kind, np.ones(4), np.zeros((4, 2)))
     _cellops(m.cells, m.area, m.bary, V)
     _assembly(m)
 
@@ -87,7 +87,7 @@ def _run3():
     moments(parts.x, parts.v - out, parts.cell, cells, bary, points, mom)
     fit(mom, V, np.empty_like(V), 1e-3)
     P.backtrack(np.arange(4), np.zeros(4, dtype=np.int64), V, V, 0.1, 0.25, 10, points, cells,
-                bary, nbr, kind, np.ones(4), np.zeros((4, 3)))
+                bary, h, nbr, kind, np.ones(4), np.zeros((4, 3)))
     _cellops(cells, np.ones(1), bary, V)
 
 

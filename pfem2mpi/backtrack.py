@@ -3,12 +3,11 @@ the increment a virtual particle arriving there would bring, traced back along t
 (particles._backtrack_paths).  A path that runs into a cell of another rank's part is handed to
 that cell's owner with its state at the start of the sub-step, as the particles are (migration.py),
 hop after hop, and its value goes back to the node's rank at the end: the value is the same on
-any number of ranks.  Only a sub-step longer than the ghost layer ends a path early (the node
-keeps its fallback, counted in summary.json `empty_node_backtracks_failed`): a sub-step is
-sized at the node, by its speed and cells (at most max_substeps of them), so a path that runs
-into much faster flow, or a run near substep_courant = 1 or above max CFL of about
-4 x max_substeps x substep_courant, can take such a sub-step; the particles' kernel has the
-same limit (`halo_overruns`)."""
+any number of ranks.  A sub-step runs at most half the size of the cell it starts in (the
+kernel splits the rest of a path that meets faster flow or smaller cells), so it stays in the
+ghost layer; only where the cells around it are much smaller still can one leave it from an
+owned cell, and that path ends early (the node keeps its fallback, counted in summary.json
+`empty_node_backtracks_failed`; zero in every run so far, as the particles' `halo_overruns`)."""
 import numpy as np
 from mpi4py import MPI
 
@@ -34,7 +33,7 @@ def trace(mesh, local_cell, nodes, node_cell, V, A, A_time, dt, courant, max_sub
     nodes.  local_cell maps mesh cell ids to local cells
     (migration.Migrator.local_cell)."""
     comm, d = mesh.comm, mesh.dim
-    geo = (mesh.points, mesh.cells, mesh.bary, mesh.nbr, edge_kind, mesh.n_own_cells)
+    geo = (mesh.points, mesh.cells, mesh.bary, mesh.h, mesh.nbr, edge_kind, mesh.n_own_cells)
     paths = P.new_paths(len(nodes), d)
     P.backtrack_start(paths, nodes, node_cell, V, dt, courant, max_sub, mesh.points, mesh.cells,
                       mesh.bary, node_h)

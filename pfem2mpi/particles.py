@@ -1041,6 +1041,10 @@ def _dist(x, y):
 # the sub-steps left and their length, its status (ACTIVE; DONE with out set; MIGRATE: to be
 # continued by the owner of `cell`; GONE: left this rank's cells from an owned cell, the node
 # keeps its fallback) and the value it brings (out)
+# a back-traced sub-step runs at most this many sizes of the cell it starts in (else the rest of
+# the path is split), and a path takes at most BACKTRACK_MAX_LEFT sub-steps
+BACKTRACK_RUN = 0.5
+BACKTRACK_MAX_LEFT = 1 << 20
 PATH_FIELDS = {"x": (np.float64, VEC), "cell": (np.int32, 0), "g": (np.float64, VEC),
                "u0": (np.float64, VEC), "elapsed": (np.float64, 0), "left": (np.int32, 0),
                "hs": (np.float64, 0), "status": (np.int8, 0), "out": (np.float64, VEC)}
@@ -1079,7 +1083,7 @@ def _backtrack_start(nodes, node_cell, V, dt, courant, max_sub, points, cells, b
 
 @njit(cache=True)
 def _backtrack_paths(x, cell, g, u0, elapsed, left, hs, status, out, V, A, A_time, dt, points,
-                     cells, bary, nbr, edge_kind, n_own_cells, D):
+                     cells, bary, h_cell, nbr, edge_kind, n_own_cells, D):
     """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V
     backwards from the node for dt (midpoint sub-steps) and set out = V(x_d) - V(x_i) plus the
     acceleration A integrated along the path, i.e. the increment a particle arriving at the
@@ -1088,11 +1092,17 @@ def _backtrack_paths(x, cell, g, u0, elapsed, left, hs, status, out, V, A, A_tim
     A_time(x_b), the local rate dV_D/dt of the boundary value: before it entered, that fluid
     did not move through the mesh.
 
+    The sub-steps are sized at the node (_backtrack_start); a sub-step that would run further
+    than BACKTRACK_RUN times the size of the cell it starts in (the path met faster flow or
+    smaller cells) splits the rest of the path into that many times more, shorter sub-steps.
+    The rule reads only the path's own state, so every partition takes the same sub-steps, and
+    it keeps each within the ghost layer of the cell it starts in.
+
     Works on the ACTIVE paths.  A sub-step that leaves this rank's cells from a ghost cell is
     left to that cell's owner (MIGRATE, with the state at the sub-step's start: the owner
     repeats it with the same numbers, so the value does not depend on the partition); one that
-    leaves them from an owned cell (a sub-step longer than the ghost layer) ends the path (GONE).
-    The others end DONE with out set."""
+    leaves them from an owned cell (still longer than the ghost layer: cells around it much
+    smaller than it) ends the path (GONE).  The others end DONE with out set."""
     d = len(D)
     px = np.empty(d)
     sx = np.empty(d)
@@ -1118,6 +1128,12 @@ def _backtrack_paths(x, cell, g, u0, elapsed, left, hs, status, out, V, A, A_tim
         st = DONE
         while n_left > 0:
             _interp(V, cells, c, lam, u, D)
+            run = _dist(u, zero) * h
+            reach = BACKTRACK_RUN * h_cell[c]
+            if run > reach and n_left < BACKTRACK_MAX_LEFT:
+                k = min(int(np.ceil(run / reach)), BACKTRACK_MAX_LEFT // n_left)
+                n_left *= k
+                h /= k
             for a in range(d):
                 mx[a] = px[a] - 0.5 * h * u[a]
             code, cm = _locate_inside(c, mx, points, cells, bary, nbr, edge_kind, mlam, D)
@@ -1159,6 +1175,7 @@ def _backtrack_paths(x, cell, g, u0, elapsed, left, hs, status, out, V, A, A_tim
             cell[q] = c
             elapsed[q] = el
             left[q] = n_left
+            hs[q] = h
             for a in range(d):
                 x[q, a] = px[a]
                 g[q, a] = gp[a]
@@ -1182,23 +1199,24 @@ def backtrack_start(paths, nodes, node_cell, V, dt, courant, max_sub, points, ce
     p["status"][:] = ACTIVE
 
 
-def backtrack_paths(paths, V, A, A_time, dt, points, cells, bary, nbr, edge_kind, n_own_cells):
-    """Advance the ACTIVE paths (see _backtrack_paths)."""
+def backtrack_paths(paths, V, A, A_time, dt, points, cells, bary, h, nbr, edge_kind,
+                    n_own_cells):
+    """Advance the ACTIVE paths (see _backtrack_paths; h: the cells' sizes)."""
     p = paths
     _backtrack_paths(p["x"], p["cell"], p["g"], p["u0"], p["elapsed"], p["left"], p["hs"],
-                     p["status"], p["out"], V, A, A_time, float(dt), points, cells, bary, nbr,
+                     p["status"], p["out"], V, A, A_time, float(dt), points, cells, bary, h, nbr,
                      edge_kind, n_own_cells, _dim(points))
 
 
-def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, nbr, edge_kind,
-              node_h, out, A_time=None):
+def backtrack(nodes, node_cell, V, A, dt, courant, max_sub, points, cells, bary, h, nbr,
+              edge_kind, node_h, out, A_time=None):
     """The paths of `nodes` on these cells alone (backtrack.trace continues them on other
     ranks): out[i] for each path that ends here; returns the number of the others (their
     nodes keep the value in out).  A_time defaults to zero."""
     A_time = np.zeros_like(V) if A_time is None else A_time
     paths = new_paths(len(nodes), points.shape[1])
     backtrack_start(paths, nodes, node_cell, V, dt, courant, max_sub, points, cells, bary, node_h)
-    backtrack_paths(paths, V, A, A_time, dt, points, cells, bary, nbr, edge_kind, len(cells))
+    backtrack_paths(paths, V, A, A_time, dt, points, cells, bary, h, nbr, edge_kind, len(cells))
     done = paths["status"] == DONE
     out[nodes[done]] = paths["out"][done]
     return int((~done).sum())

@@ -423,7 +423,7 @@ def test_backtrack_uniform_field_3d(cube):
     assert len(interior) == 8
     out = np.full((len(m.points), 3), np.nan)
     failed = P.backtrack(interior, node_cell, V, A, 0.4, 0.25, 50, m.points, m.cells, m.bary,
-                         m.nbr, m.edge_kind, node_h, out)
+                         m.h, m.nbr, m.edge_kind, node_h, out)
     assert failed == 0
     assert np.abs(out[interior] - [0.2, -0.4, 0.8]).max() < 1e-13
     assert np.isnan(np.delete(out, interior, axis=0)).all()
@@ -433,7 +433,7 @@ def test_backtrack_uniform_field_3d(cube):
     out2 = np.full((len(m.points), 3), np.nan)
     node = int(np.flatnonzero(np.all(np.isclose(m.points, [1 / 3, 1 / 3, 1 / 3]), axis=1))[0])
     assert P.backtrack(np.array([node]), node_cell, V2, 0 * A, 5.0, 0.25, 50, m.points, m.cells,
-                       m.bary, m.nbr, m.edge_kind, node_h, out2) == 0
+                       m.bary, m.h, m.nbr, m.edge_kind, node_h, out2) == 0
     assert out2[node, 0] == pytest.approx(1.0 - 4 / 3, abs=1e-5) and out2[node, 1:] == pytest.approx(0)
 
 

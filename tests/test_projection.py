@@ -88,14 +88,14 @@ def test_backtracked_value_of_an_empty_node(mesh):
     out = np.full((len(m.points), 2), np.nan)
     kind = np.where(m.edge_bnd >= 0, OPEN, -1)
     failed = P.backtrack(interior, node_cell, V, A, 0.1, 0.25, 50, m.points, m.cells, m.bary,
-                         m.nbr, kind, node_h, out)
+                         m.h, m.nbr, kind, node_h, out)
     assert failed == 0
     assert np.allclose(out[interior], [0.05, -0.1], atol=1e-13)
     # a linear field u = (y, 0) transported by itself: V(x_d) - V(x_i) = -dt * v * 1 = 0 for v = 0
     V2 = np.stack([m.points[:, 1], np.zeros(len(m.points))], 1)
     out2 = np.full((len(m.points), 2), np.nan)
     P.backtrack(interior, node_cell, V2, 0 * A, 0.1, 0.25, 50, m.points, m.cells, m.bary,
-                m.nbr, kind, node_h, out2)
+                m.h, m.nbr, kind, node_h, out2)
     assert np.abs(out2[interior]).max() < 1e-12
 
 
