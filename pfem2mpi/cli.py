@@ -13,13 +13,22 @@ def _rank():
     return 0
 
 
+def error_line(text):
+    """One line on stderr in a single write, after whatever stdout holds: mpirun forwards the two
+    streams separately, and print's separate write of the newline let a progress line land
+    inside an error message ("... saved in DIRcheckpoint DIR/ckpt_... (0.1 s)")."""
+    sys.stdout.flush()
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
 class Parser(argparse.ArgumentParser):
     """Command-line errors are printed by rank 0 only; every rank exits with status 2."""
 
     def error(self, message):
         if _rank() == 0:
             self.print_usage(sys.stderr)
-            print(f"{self.prog}: error: {message}", file=sys.stderr, flush=True)
+            error_line(f"{self.prog}: error: {message}")
         sys.exit(2)
 
 
@@ -81,7 +90,7 @@ def check(argv):
         report = on_root(comm, go)
     except (RunError, CaseError) as e:
         if comm.rank == 0:
-            print(f"pfem2mpi check: error: {e}", file=sys.stderr, flush=True)
+            error_line(f"pfem2mpi check: error: {e}")
         return 2
     if comm.rank == 0:
         print(report, flush=True)
@@ -116,7 +125,7 @@ def main(argv=None):
                       restart=args.restart, max_wall_time=args.max_wall_time)
     except (RunError, CaseError) as e:
         if comm.rank == 0:
-            print(f"pfem2mpi: error: {e}", file=sys.stderr, flush=True)
+            error_line(f"pfem2mpi: error: {e}")
         return 2
     stopped = summary.get("stopped") or ""
     if stopped.startswith("signal"):      # stopped by a signal: the conventional 128 + signal

@@ -1,13 +1,13 @@
 """A whole run: mesh, solver, time loop with forces and progress, run directory, summary."""
 import os
 import signal
-import sys
 import time
 
 import numpy as np
 from mpi4py import MPI
 
 from . import checkpoint, io, xdmf
+from .cli import error_line
 from .config import PATH_CFL
 from .forces import ForceBoundary, statistics
 from .mesh import load_mesh
@@ -188,10 +188,9 @@ class Records:
                 self.logs["pressure"].add(s.step, s.t, *pv, *dp)
         if (cmax > PATH_CFL >= self.cfl_max and self.case["solver"]["pressure_gradient"] == "path"
                 and root):          # a warning: printed even with --quiet
-            print(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."
-                  f"pressure_gradient = 'path' grows grid-scale waves above a max CFL of "
-                  f"about {PATH_CFL:g}; consider 'trapezoidal' (see solver.py)",
-                  file=sys.stderr, flush=True)
+            error_line(f"pfem2mpi: warning: max CFL {cmax:.3g} at step {s.step}: solver."
+                       f"pressure_gradient = 'path' grows grid-scale waves above a max CFL of "
+                       f"about {PATH_CFL:g}; consider 'trapezoidal' (see solver.py)")
         self.cfl_max = max(self.cfl_max, cmax)
         self.cfl_hist.append(cmean)
         if root:

@@ -286,3 +286,26 @@ def test_exception_on_one_rank_ends_the_job_with_its_traceback(tmp_path):
     assert r.returncode != 0
     assert "Traceback (most recent call last)" in r.stderr
     assert "RuntimeError: test hook: rank 1 raises after step 3" in r.stderr
+
+
+def test_error_line_is_one_write_after_stdout(monkeypatch):
+    """An error reaches stderr in one write, after stdout is flushed: mpirun forwards the two
+    streams separately, and a progress line once landed between an error and its newline."""
+    import sys
+
+    from pfem2mpi.cli import error_line
+    events = []
+
+    class Stream:
+        def __init__(self, name):
+            self.name = name
+
+        def write(self, text):
+            events.append((self.name, text))
+
+        def flush(self):
+            events.append((self.name, "flush"))
+    monkeypatch.setattr(sys, "stdout", Stream("out"))
+    monkeypatch.setattr(sys, "stderr", Stream("err"))
+    error_line("pfem2mpi: error: x = 1: expected 2")
+    assert events == [("out", "flush"), ("err", "pfem2mpi: error: x = 1: expected 2\n"), ("err", "flush")]
