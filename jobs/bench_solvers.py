@@ -37,7 +37,7 @@ STAGE = {"p_": "V_pressure", "vel_": "IV_viscous"}
 
 
 def run(case, out, ranks, steps, sets):
-    cmd = ["mpirun", "-n", str(ranks), sys.executable, "-m", "pfem2mpi", case, "--out", out,
+    cmd = ["mpirun", "-n", str(ranks), sys.executable, "-m", "pfem2mpi", case, "--out", out, "--overwrite",
            "--quiet", "--steps", str(steps), "--set", "output.every=0",
            "--set", "checkpoint.every=0"]
     for s in sets:

@@ -34,7 +34,7 @@ def main():
     for dt in a.dts:
         out = os.path.join(a.out, f"dt_{dt:g}")
         cmd = ["mpirun", "-n", str(a.ranks), sys.executable, "-m", "pfem2mpi",
-               os.path.join(ROOT, "cases", "dfg_2d2.toml"), "--out", out, "--quiet",
+               os.path.join(ROOT, "cases", "dfg_2d2.toml"), "--out", out, "--overwrite", "--quiet",
                "--set", f"time.dt={dt}", "--set", f"time.end={a.end}",
                "--set", f"forces.average_from={a.end - 3}"]
         for s in a.set:

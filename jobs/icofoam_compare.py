@@ -500,7 +500,7 @@ def main():
         sets = sum((["--set", s] for s in a.set), []) + ["--set", f"time.end={end!r}"]
         print(f"pfem2mpi: {a.ranks} rank(s), dt {case['time']['dt']:g}", flush=True)
         subprocess.run(["mpirun", "-n", str(a.ranks), sys.executable, "-m", "pfem2mpi", a.case,
-                        "--out", pdir, "--quiet"] + sets, cwd=ROOT, check=True,
+                        "--out", pdir, "--overwrite", "--quiet"] + sets, cwd=ROOT, check=True,
                        env=dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1"))
     with open(os.path.join(pdir, "summary.json")) as f:
         ps = json.load(f)

@@ -88,7 +88,7 @@ def run_one(args, n, out, factor=None):
             sets += ["--set", scaled_value(args.case, args.set, key, f ** -0.5)]
     if args.restart:    # --steps bounds the run, not the case's end time (often the checkpoint's)
         sets += ["--restart", os.path.abspath(args.restart), "--set", "time.end=1e9"]
-    cmd = launcher + [sys.executable, "-m", "pfem2mpi", args.case, "--out", out,
+    cmd = launcher + [sys.executable, "-m", "pfem2mpi", args.case, "--out", out, "--overwrite",
                       "--steps", str(args.steps), "--quiet"] + sets + args.petsc
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
     print(" ".join(shlex.quote(c) for c in cmd), flush=True)

@@ -28,7 +28,7 @@ REF = json.load(open(os.path.join(ROOT, "tests", "data", "dfg_3d1z.json")))
 
 
 def run(case, out, ranks, sets):
-    cmd = ["mpirun", "-n", str(ranks), sys.executable, "-m", "pfem2mpi", case, "--out", out, "--quiet"]
+    cmd = ["mpirun", "-n", str(ranks), sys.executable, "-m", "pfem2mpi", case, "--out", out, "--overwrite", "--quiet"]
     for s in sets:
         cmd += ["--set", s]
     # os.environ, not the inherited environment (see validate_cavity.py)

@@ -43,7 +43,7 @@ def main():
     for re in a.re:
         out = os.path.join(a.out, f"re{re}")
         cmd = ["mpirun", "-n", str(a.ranks), sys.executable, "-m", "pfem2mpi",
-               os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", out, "--quiet"]
+               os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", out, "--overwrite", "--quiet"]
         for s in a.set:
             cmd += ["--set", s]
         # os.environ, not the inherited environment: importing pfem2mpi made this process an MPI

@@ -123,7 +123,7 @@ def run_one(name, h, cfl, ranks, out, sets, env=None):
         f.write(case_text(sol, h, dt))
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1", **(env or {}))
-    cmd = ["mpirun", "-n", str(ranks), sys.executable, "-m", "pfem2mpi", path, "--out", d,
+    cmd = ["mpirun", "-n", str(ranks), sys.executable, "-m", "pfem2mpi", path, "--out", d, "--overwrite",
            "--quiet"] + [a for s in sets for a in ("--set", s)]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)

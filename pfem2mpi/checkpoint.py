@@ -30,6 +30,9 @@ from .config import REQUIRED, SCHEMA, CaseError, to_toml
 from .parallel import block, block_rank, check_all, exchange, fetch, on_root, records
 
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
+# the nodal datasets and the fields of write's node records they hold
+NODE_DATA = {"nodes/velocity": "V", "nodes/pressure": "p", "nodes/velocity_prev": "Vp",
+             "nodes/acceleration_prev": "Ap"}
 NAME = re.compile(r"ckpt_(\d+)\.h5$")
 # what a restart may change; every other key of the case must equal the checkpoint's
 MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.pressure",
@@ -125,14 +128,16 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
         w.attrs("counters", substeps=comm.allreduce(c.substeps), overruns=comm.allreduce(c.overruns),
                 empty_nodes=comm.allreduce(c.empty_nodes),
                 backtrack_failed=comm.allreduce(c.backtrack_failed))
-        w.block("nodes/velocity", lo, nodes["V"])
-        w.block("nodes/pressure", lo, nodes["p"])
-        w.block("nodes/velocity_prev", lo, nodes["Vp"])
-        w.block("nodes/acceleration_prev", lo, nodes["Ap"])
+        sums = {}
+        for name, key in NODE_DATA.items():
+            w.block(name, lo, nodes[key])
+            sums[name] = h5.checksum(comm, nodes[key], lo)
         if hook:
             hook("nodes")
         for k in P.CHECKPOINT_FIELDS:
             w.block(f"particles/{k}", plo, prt[k])
+            sums[f"particles/{k}"] = h5.checksum(comm, prt[k], plo)
+        w.attrs("checksums", **{k: np.uint64(v) for k, v in sums.items()})
         names = comm.bcast(sorted(logs) if comm.rank == 0 else None, root=0)
         for name in names:
             rows = np.array(logs[name].rows, dtype=float) if comm.rank == 0 else None
@@ -238,21 +243,26 @@ def read(comm, path, mesh, solver, attrs):
     N, Nc, n = mesh.n_nodes, mesh.n_cells, mesh.n_own_nodes
     lo, hi = block(N, comm.size, comm.rank)
     err = None
+    blocks, sums, Np, plo = {}, {}, 0, 0
     try:
         with h5py.File(path, "r") as f:
-            blockvals = np.concatenate([
-                h5.read_block(f["nodes/velocity"], lo, hi),
-                h5.read_block(f["nodes/pressure"], lo, hi)[:, None],
-                h5.read_block(f["nodes/velocity_prev"], lo, hi),
-                h5.read_block(f["nodes/acceleration_prev"], lo, hi)], axis=1)
+            for name in NODE_DATA:
+                blocks[name] = h5.read_block(f[name], lo, hi)
             Np = f["particles/pid"].shape[0]
             plo, phi = block(Np, comm.size, comm.rank)
-            prt = records(**{k: h5.read_block(f[f"particles/{k}"], plo, phi)
-                             for k in ("cell", "pid", "x", "v")})
+            for k in P.CHECKPOINT_FIELDS:
+                blocks[f"particles/{k}"] = h5.read_block(f[f"particles/{k}"], plo, phi)
+            sums = {k: int(v) for k, v in f["checksums"].attrs.items()} if "checksums" in f else {}
             hist = {k: f[f"history/{k}"][...] for k in f["history"]} if comm.rank == 0 else None
     except (OSError, KeyError, ValueError) as e:
         err = f"checkpoint {path!r} cannot be read on rank {comm.rank}: it is truncated or damaged ({e})"
     check_all(comm, err is None, err)
+    check_contents(comm, path, blocks, sums, lo, plo, Nc)
+    blockvals = np.concatenate([blocks["nodes/velocity"], blocks["nodes/pressure"][:, None],
+                                blocks["nodes/velocity_prev"], blocks["nodes/acceleration_prev"]],
+                               axis=1)
+    prt = records(**{k: blocks[f"particles/{k}"] for k in ("cell", "pid", "x", "v")})
+    del blocks
 
     vals = fetch(comm, mesh.node_mid[:n], lo, blockvals)
     d = mesh.dim
@@ -294,6 +304,24 @@ def read(comm, path, mesh, solver, attrs):
               A_prev=A_prev, seeded=int(attrs["seeded"]), outflow=int(attrs["outflow"]),
               deleted=int(attrs["deleted"]))
     return s, hist
+
+
+def check_contents(comm, path, blocks, sums, lo, plo, n_cells):
+    """Collective: the blocks read from checkpoint `path` are what was written (checksums, when
+    the file has them) and hold a state (finite fields, particle cells of the mesh); a damaged
+    file ends the run here, before the run directory is written."""
+    for name in sorted(blocks):                # the same order on every rank (collectives)
+        if name in sums:
+            got = h5.checksum(comm, blocks[name], plo if name.startswith("particles/") else lo)
+            check_all(comm, got == sums[name], f"checkpoint {path!r} is damaged: {name} does not "
+                                               "match the checksum it was written with")
+    for name, a in sorted(blocks.items()):
+        if a.dtype.kind == "f":
+            check_all(comm, bool(np.isfinite(a).all()),
+                      f"checkpoint {path!r} is damaged: {name} holds values that are not finite")
+    cell = blocks["particles/cell"]
+    check_all(comm, bool(((cell >= 0) & (cell < n_cells)).all()),
+              f"checkpoint {path!r} is damaged: particle cells outside the mesh's 0 .. {n_cells - 1}")
 
 
 def restore_counters(comm, path, solver):

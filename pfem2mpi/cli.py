@@ -45,7 +45,15 @@ def parser():
                    help="continue from a checkpoint file, or the newest one in --out ('latest')")
     p.add_argument("--max-wall-time", metavar="SECONDS|HH:MM:SS", type=wall_time,
                    help="write a checkpoint and stop before this much wall time has passed")
+    p.add_argument("--allow-geo", action="store_true", help=ALLOW_GEO)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier run in --out (by default a new run there is refused: "
+                        "continue it with --restart latest, or give another --out)")
     return p
+
+
+ALLOW_GEO = ("mesh a .geo mesh.file with gmsh (a .geo file is a gmsh script, which can run shell "
+             "commands: only for a file you trust)")
 
 
 def wall_time(text):
@@ -70,6 +78,7 @@ def check_parser():
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--ranks", type=int, default=None,
                    help="show the METIS partition for this many ranks (default: the MPI size)")
+    p.add_argument("--allow-geo", action="store_true", help=ALLOW_GEO)
     return p
 
 
@@ -86,7 +95,7 @@ def check(argv):
     try:
         def go():
             case = load_case(args.case, args.set)
-            return describe(case, args.ranks or comm.size)
+            return describe(case, args.ranks or comm.size, args.allow_geo)
         report = on_root(comm, go)
     except (RunError, CaseError) as e:
         if comm.rank == 0:
@@ -103,6 +112,8 @@ def main(argv=None):
         return check(argv[1:])
     p = parser()
     args, petsc_args = p.parse_known_args(argv)
+    if args.steps is not None and args.steps < 0:
+        p.error(f"argument --steps: {args.steps}: expected a number of steps >= 0")
     typos = [a for a in petsc_args if a.startswith("--")]
     if typos:      # PETSc options have one dash: a double-dash unknown is a mistyped option
         p.error(f"unrecognised option(s) {' '.join(typos)}")
@@ -122,7 +133,8 @@ def main(argv=None):
         out = args.out or os.path.join("results", case["name"])
         from .run import run
         summary = run(comm, case, out, max_steps=args.steps, quiet=args.quiet,
-                      restart=args.restart, max_wall_time=args.max_wall_time)
+                      restart=args.restart, max_wall_time=args.max_wall_time,
+                      allow_geo=args.allow_geo, overwrite=args.overwrite)
     except (RunError, CaseError) as e:
         if comm.rank == 0:
             error_line(f"pfem2mpi: error: {e}")

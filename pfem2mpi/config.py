@@ -146,6 +146,8 @@ def apply_overrides(raw, overrides):
 
 def _typed(value, typ, where):
     if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        if not math.isfinite(value):
+            raise CaseError(f"{where} = {value!r}: expected a finite number")
         return float(value)
     if typ is int and isinstance(value, int) and not isinstance(value, bool):
         return value
@@ -173,6 +175,28 @@ def check_expression(expr, where):
         parse(expr)
     except ExpressionError as e:
         raise CaseError(f"{where} = {expr!r}: {e}; allowed: {allowed()}") from None
+
+
+def check_name(name, source):
+    """The case name names the default run directory results/<name>: one plain path component."""
+    if (not isinstance(name, str) or not name or len(name) > 100 or name in (".", "..")
+            or any(c in name for c in "/\\") or not name.isprintable()):
+        raise CaseError(f"{source}: name = {name!r}: expected a short name that is one file name "
+                        "(no '/', no control characters; it names the run directory "
+                        "results/<name>)")
+
+
+def check_reference(ref, source):
+    """[reference]: each published value a finite non-zero number or an interval [low, high]."""
+    def finite(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    for k, v in ref.items():
+        if finite(v) and v != 0:
+            continue
+        if isinstance(v, list) and len(v) == 2 and all(finite(x) for x in v) and v[0] <= v[1]:
+            continue
+        raise CaseError(f"{source}: reference.{k} = {v!r}: expected a non-zero number or an "
+                        "interval [low, high] of numbers")
 
 
 def validate(raw, source="<case>"):
@@ -203,6 +227,9 @@ def validate(raw, source="<case>"):
                 out[k] = copy.deepcopy(default)
         case[sec] = out
     case["name"] = raw.get("name", os.path.splitext(os.path.basename(source))[0])
+    if "name" in raw:
+        check_name(raw["name"], source)
+    check_reference(case["reference"], source)
 
     for k in ("density", "viscosity"):
         if not case["fluid"][k] > 0:
@@ -265,7 +292,11 @@ def validate(raw, source="<case>"):
     for k in ("theta_viscous", "theta_pressure"):
         if not 0 < case["solver"][k] <= 1:
             raise CaseError(f"{source}: solver.{k} = {case['solver'][k]}: must be in (0, 1]")
+    if t["max_steps"] < 0:
+        raise CaseError(f"{source}: time.max_steps = {t['max_steps']}: must be >= 0 (0: no limit)")
     m = case["mesh"]
+    if not m["size_factor"] > 0:
+        raise CaseError(f"{source}: mesh.size_factor = {m['size_factor']}: must be positive")
     if not m["max_cells"] > 0:
         raise CaseError(f"{source}: mesh.max_cells = {m['max_cells']}: must be positive")
     if (m["file"] is None) == (m["generator"] is None):
@@ -300,6 +331,9 @@ def validate(raw, source="<case>"):
             for i, e in enumerate(vel):
                 check_expression(e, f"{where}.velocity[{i}]")
             out["velocity"] = list(vel)
+        if "velocity" in bc and "pressure" in bc:
+            raise CaseError(f"{where}: gives both 'velocity' and 'pressure': a boundary is either "
+                            "a velocity (wall, inflow) or a pressure (open) boundary")
         if "pressure" in bc:
             check_expression(bc["pressure"], f"{where}.pressure")
             out["pressure"] = bc["pressure"]

@@ -460,6 +460,21 @@ def default_iterative(prefix, dim, rows):
 
 
 def constant_solver(comm, A, prefix, dim):
+    """The solver of a constant system (_constant_solver); a PETSc error in its set-up (a bad
+    -<prefix> option or solver.petsc_options entry: the same on every rank) is a RunError naming
+    it."""
+    from .parallel import RunError
+    try:
+        return _constant_solver(comm, A, prefix, dim)
+    except PETSc.Error as e:
+        lines = [ln.split("] ", 1)[-1].strip() for ln in str(e).splitlines() if ln.strip()]
+        reason = next((ln for ln in reversed(lines) if not ln.startswith("error code")), lines[-1])
+        raise RunError(f"the {'viscous' if prefix == 'vel_' else 'pressure'} solver ({prefix}) "
+                       f"cannot be set up: {reason} (PETSc error {e.ierr}); check the "
+                       f"-{prefix}... options and solver.petsc_options") from None
+
+
+def _constant_solver(comm, A, prefix, dim):
     """The solver of a constant system: direct_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
     the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
     PETSc's smoothed-aggregation GAMG), set up once.  Options given with -<prefix>... or solver.petsc_options

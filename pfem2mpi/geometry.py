@@ -38,6 +38,11 @@ def _params(kind, params, **defaults):
                 f"valid parameters: {', '.join(defaults)}")
     p = {**defaults, **params}
     for key, value in params.items():
+        default = defaults[key]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if isinstance(default, (int, float)) and not isinstance(default, bool) and not (
+                number and math.isfinite(value)):
+            raise ValueError(f"{kind}: parameter {key!r} = {value!r}: expected a finite number")
         if key.endswith("size") and value is not None and not value > 0:
             raise ValueError(f"{kind}: parameter {key!r} must be > 0, got {value!r}")
         if key.endswith("band") and not (isinstance(value, (int, float)) and value >= 0):

@@ -70,6 +70,32 @@ class Writer:
             self.f = None
 
 
+CHECKSUM_ROWS = 1 << 18
+
+
+def checksum(comm, data, lo):
+    """Collective: a checksum of a dataset whose rows [lo, lo + len(data)) this rank holds, the
+    same for every split of the rows among ranks (so a file written on N ranks is checked on M):
+    the sum over elements of bits(value) * (2 k + 1) modulo 2^64, k the element's index in the
+    whole dataset, bits the 64-bit pattern of a float64 or of an integer widened to int64.
+    Catches a damaged block of a checkpoint that h5py still reads (a flipped byte of data)."""
+    a = np.asarray(data)
+    width = int(np.prod(a.shape[1:], dtype=np.int64))
+    total = np.uint64(0)
+    for r0 in range(0, len(a), CHECKSUM_ROWS):
+        rows = a[r0:r0 + CHECKSUM_ROWS].reshape(-1, width)
+        if rows.dtype == np.float64:
+            bits = np.ascontiguousarray(rows).view(np.uint64)
+        else:
+            bits = rows.astype(np.int64).view(np.uint64)
+        k = np.arange((lo + r0) * width, (lo + r0 + len(rows)) * width, dtype=np.uint64)
+        total += np.sum(bits.ravel() * (k * np.uint64(2) + np.uint64(1)), dtype=np.uint64)
+    out = np.array([total], dtype=np.uint64)
+    from mpi4py import MPI
+    comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
+    return int(out[0])
+
+
 def read_block(ds, lo, hi):
     """Rows [lo, hi) of a dataset as a numpy array."""
     if hi <= lo:

@@ -5,37 +5,77 @@ Only rank 0 writes.  Files are written to a temporary name and renamed, and the 
 flushed every step, so an interrupted run leaves complete files behind.
 """
 import csv
+import glob
 import json
 import os
 
 from .config import to_toml
+from .parallel import RunError
 
 FORCE_HEADER = {2: ["step", "time", "fx", "fy", "cd", "cl"],
                 3: ["step", "time", "fx", "fy", "fz", "cd", "cl", "cz"]}
 
 
 def check_writable(out_dir):
-    """Create the run directory (rank 0); raises OSError naming the path if it cannot be written."""
+    """Create the run directory (rank 0); raises RunError naming the path if it cannot be written."""
     try:
         os.makedirs(out_dir, exist_ok=True)
+        ck = os.path.join(out_dir, "checkpoints")
+        if os.path.exists(ck) and not os.path.isdir(ck):
+            raise RunError(f"the output folder {out_dir!r} has a file named checkpoints, where "
+                           "the run writes its checkpoint folder")
         probe = os.path.join(out_dir, ".write-test")
         with open(probe, "w") as f:
             f.write("ok")
         os.remove(probe)
     except OSError as e:
-        raise OSError(f"the output folder {out_dir!r} cannot be written: {e.strerror or e}") from None
+        raise RunError(f"the output folder {out_dir!r} cannot be written: {e.strerror or e}") from None
 
 
-def prepare(out_dir, case):
-    """Check the run directory and write the resolved case into it (rank 0)."""
+# what a run writes into its directory (and its checkpoints/ckpt_*.h5)
+RUN_FILES = ("case.toml", "steps.csv", "pressure.csv", "summary.json", "fields.h5", "fields.xdmf",
+             "particles.h5", "particles.xdmf", "forces.png")
+
+
+def earlier_run(out_dir):
+    """The files of a run already in out_dir (names relative to it)."""
+    found = [f for f in RUN_FILES if os.path.exists(os.path.join(out_dir, f))]
+    for pattern in ("forces_*.csv", os.path.join("checkpoints", "ckpt_*.h5*")):
+        found += sorted(os.path.relpath(p, out_dir) for p in glob.glob(os.path.join(out_dir, pattern)))
+    return found
+
+
+def claim(out_dir, continuing, overwrite):
+    """Create the run directory (rank 0), before anything else of a run.  A new run (not one
+    that continues a checkpoint of its own) does not write over an earlier one (its checkpoints
+    would outrank the new ones, its logs would be cut): refused unless `overwrite`, and then
+    prepare removes the earlier run's files once the starting state is read."""
     check_writable(out_dir)
+    found = [] if continuing else earlier_run(out_dir)
+    if found and not overwrite:
+        shown = ", ".join(found[:4]) + (f" and {len(found) - 4} more" if len(found) > 4 else "")
+        raise RunError(f"the output folder {out_dir!r} holds an earlier run ({shown}): continue it "
+                       "with --restart latest, give another --out, or add --overwrite to replace it")
+
+
+def prepare(out_dir, case, replace=False):
+    """Check the run directory and write the resolved case into it (rank 0); replace: first
+    remove an earlier run's files (only those: RUN_FILES, forces_*.csv, checkpoints/ckpt_*)."""
+    check_writable(out_dir)
+    for f in earlier_run(out_dir) if replace else []:
+        os.remove(os.path.join(out_dir, f))
     write_atomic(os.path.join(out_dir, "case.toml"), to_toml(case))
 
 
 def write_atomic(path, text):
     tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)        # (a full disk: no empty .tmp left behind)
+        raise
     os.replace(tmp, path)
 
 

@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,13 +94,48 @@ class Mesh:
 
 
 # ----------------------------------------------------------------------------------- reading
-def read_gmsh(path, size_factor=1.0, max_cells=None):
-    """Read a gmsh .msh (2.2 or 4.1) or .geo file with the gmsh API; returns a GlobalMesh.  A
-    .geo file is meshed here, refused if it would have more than max_cells triangles."""
-    import gmsh
-
+def check_mesh_file(path, allow_geo=False):
+    """Refuse what gmsh would run as a script: gmsh.open runs a .geo file's commands (SystemCall
+    runs shell commands), parses a file of any other unknown kind as .geo, and merges a
+    'FILE.opt' beside the file, which is .geo text too.  So only a file named .msh whose first
+    line is $MeshFormat is read as data (and through a link in a private folder, with no .opt
+    beside it: open_mesh_data); a .geo only with allow_geo (the command line's --allow-geo: the
+    person running decides, not the case file)."""
     if not os.path.isfile(path):
         raise RunError(f"mesh file {path!r} does not exist")
+    if path.endswith(".geo"):
+        if allow_geo:
+            return
+        raise RunError(f"mesh file {path!r} is a gmsh script (.geo), which can run shell "
+                       f"commands (SystemCall): mesh it with gmsh first (gmsh -2 {path} -o "
+                       "MESH.msh, -3 in 3D) and give the .msh, or run with --allow-geo if you "
+                       "trust it")
+    try:
+        with open(path, "rb") as f:
+            first = f.readline(64).strip()
+    except OSError as e:
+        raise RunError(f"mesh file {path!r} cannot be read: {e.strerror or e}") from None
+    if not path.endswith(".msh") or first != b"$MeshFormat":
+        raise RunError(f"mesh file {path!r} is not a gmsh .msh file (expected a name ending in "
+                       f".msh whose first line is $MeshFormat; the first line is {first[:30]!r})")
+
+
+def read_gmsh(path, size_factor=1.0, max_cells=None, allow_geo=False):
+    """Read a gmsh .msh (2.2 or 4.1) file with the gmsh API, or, with allow_geo, a .geo file,
+    meshed here and refused if it would have more than max_cells triangles (check_mesh_file);
+    returns a GlobalMesh."""
+    check_mesh_file(path, allow_geo)
+    with tempfile.TemporaryDirectory(prefix="pfem2mpi-mesh-") as private:
+        if path.endswith(".msh"):
+            link = os.path.join(private, "mesh.msh")   # (gmsh would merge PATH.opt, not this)
+            os.symlink(os.path.abspath(path), link)
+            return _read_gmsh(link, path, size_factor, max_cells)
+        return _read_gmsh(path, path, size_factor, max_cells)
+
+
+def _read_gmsh(path, shown, size_factor, max_cells):
+    import gmsh
+
     from .geometry import _gmsh_initialized
 
     own = not _gmsh_initialized()
@@ -114,16 +150,16 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
         try:
             gmsh.open(path)
         except Exception as e:
-            raise RunError(f"mesh file {path!r} cannot be read by gmsh: {e}") from None
+            raise RunError(f"mesh file {shown!r} cannot be read by gmsh: {e}") from None
         if path.endswith(".geo"):
             from .geometry import TooLarge, generate_mesh
             try:
-                generate_mesh(max_cells, f"mesh.file = {path!r}", size_factor)
+                generate_mesh(max_cells, f"mesh.file = {shown!r}", size_factor)
             except TooLarge as e:
                 raise RunError(str(e)) from None
         tags, coords, _ = gmsh.model.mesh.getNodes()
         if len(tags) == 0:
-            raise RunError(f"mesh file {path!r} holds no nodes")
+            raise RunError(f"mesh file {shown!r} holds no nodes")
         index = np.full(int(tags.max()) + 1, -1, dtype=np.int64)
         index[tags.astype(np.int64)] = np.arange(len(tags))
         # the dimension is the file's: tetrahedra make it 3D, else triangles 2D
@@ -134,14 +170,14 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
         blocks = []
         for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=d)):
             if etype != simplex.GMSH_CELL[d]:
-                raise RunError(f"mesh {path!r}: only {d + 1}-node {cell_name}s are supported, found "
+                raise RunError(f"mesh {shown!r}: only {d + 1}-node {cell_name}s are supported, found "
                                f"gmsh element type {etype}")
             blocks.append(enodes.reshape(-1, d + 1))
         if not blocks:
-            raise RunError(f"mesh {path!r} holds no triangles or tetrahedra")
+            raise RunError(f"mesh {shown!r} holds no triangles or tetrahedra")
         cells = index[np.concatenate(blocks).astype(np.int64)]
         if max_cells is not None and len(cells) > max_cells:
-            raise RunError(f"mesh {path!r} has {len(cells)} {cell_name}s, more than mesh.max_cells = "
+            raise RunError(f"mesh {shown!r} has {len(cells)} {cell_name}s, more than mesh.max_cells = "
                            f"{max_cells} (raise mesh.max_cells to run it)")
 
         group = "curve" if d == 2 else "surface"
@@ -149,23 +185,23 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
         for dim, ptag in gmsh.model.getPhysicalGroups(dim=d - 1):
             name = gmsh.model.getPhysicalName(dim, ptag)
             if not name:
-                raise RunError(f"mesh {path!r}: physical {group} group {ptag} has no name; "
+                raise RunError(f"mesh {shown!r}: physical {group} group {ptag} has no name; "
                                "name every boundary group in gmsh")
             if name not in names:
                 names.append(name)
             for ent in gmsh.model.getEntitiesForPhysicalGroup(dim, ptag):
                 for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=d - 1, tag=ent)):
                     if etype != simplex.GMSH_FACET[d]:
-                        raise RunError(f"mesh {path!r}: boundary elements must be {d}-node "
+                        raise RunError(f"mesh {shown!r}: boundary elements must be {d}-node "
                                        f"{'lines' if d == 2 else 'triangles'}")
                     e = index[enodes.astype(np.int64)].reshape(-1, d)
                     bedges.append(e)
                     btag.append(np.full(len(e), names.index(name)))
         if not names:
-            raise RunError(f"mesh {path!r} has no named physical {group} groups: the boundaries "
+            raise RunError(f"mesh {shown!r} has no named physical {group} groups: the boundaries "
                            "must be named physical groups")
         if len(names) > MAX_BOUNDARIES:
-            raise RunError(f"mesh {path!r} names {len(names)} physical {group} groups; at most "
+            raise RunError(f"mesh {shown!r} names {len(names)} physical {group} groups; at most "
                            f"{MAX_BOUNDARIES} boundaries are supported (merge groups that share "
                            "a boundary condition)")
     finally:
@@ -178,8 +214,8 @@ def read_gmsh(path, size_factor=1.0, max_cells=None):
     renum[used] = np.arange(len(used))
     bedges = renum[np.concatenate(bedges)]
     if (bedges < 0).any():
-        raise RunError(f"mesh {path!r}: boundary {facet_name}s use nodes that no {cell_name} uses")
-    return orient(GlobalMesh(xyz[used].copy(), renum[cells], bedges, np.concatenate(btag), names), path)
+        raise RunError(f"mesh {shown!r}: boundary {facet_name}s use nodes that no {cell_name} uses")
+    return orient(GlobalMesh(xyz[used].copy(), renum[cells], bedges, np.concatenate(btag), names), shown)
 
 
 def orient(gm, where="mesh"):
@@ -326,7 +362,8 @@ def checkpoint_flow(path, n_nodes, n_cells, chunk=1 << 22):
         with h5py.File(path, "r") as f:
             velocity = f["nodes/velocity"][...]
             cells = f["particles/cell"]
-            if len(velocity) != n_nodes or not np.issubdtype(cells.dtype, np.integer):
+            if (len(velocity) != n_nodes or not np.issubdtype(cells.dtype, np.integer)
+                    or not np.isfinite(velocity).all()):       # (checkpoint.read reports it)
                 return None, None
             counts = np.zeros(n_cells, dtype=np.int64)
             for lo in range(0, len(cells), chunk):
@@ -600,7 +637,7 @@ def dmplex_cells(dm, mesh_cell):
     return np.sort(mesh_cell[~ghost]), np.sort(mesh_cell[ghost])
 
 
-def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=False):
+def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=False, allow_geo=False):
     """Read (or generate) the case's mesh on rank 0, partition it with METIS, give each rank its
     Mesh, and hand the same partition to a distributed DMPlex, checked against the solver's
     owned and ghost cells.  The solver works on the plain arrays, so the DMPlex (about 4 KB per
@@ -612,7 +649,7 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
     def build():
         from .boundary import check_names
         path = mesh_source(case)
-        gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"])
+        gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"], allow_geo)
         check_names(gm.names, case, path)
         from .config import check_dimension
         check_dimension(case, gm.dim, repr(path))

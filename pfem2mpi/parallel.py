@@ -83,10 +83,20 @@ def sum_ghosts(vec):
 
 
 def abort_on_exception(comm=MPI.COMM_WORLD):
-    """Install an excepthook that prints the traceback of the failing rank and aborts all ranks."""
+    """Install an excepthook that aborts all ranks when one rank fails alone: a failed write (an
+    OSError: a full disk, a folder taken away) with one line naming it, exit status 2; anything
+    else (a bug) with its traceback, status 1.  Whatever was written before stays complete
+    (files are written under a temporary name and renamed)."""
     default = sys.excepthook
 
     def hook(typ, value, tb):
+        if issubclass(typ, OSError):
+            what = f"{value.strerror}: {value.filename!r}" if value.strerror else str(value)
+            sys.stdout.flush()
+            sys.stderr.write(f"pfem2mpi: error: rank {comm.rank}: a write failed: {what} (the "
+                             "outputs and checkpoints written before it are complete)\n")
+            sys.stderr.flush()
+            comm.Abort(2)
         default(typ, value, tb)
         sys.stderr.flush()
         if comm.size > 1:

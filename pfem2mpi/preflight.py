@@ -14,10 +14,11 @@ from .mesh import cell_work, metis_partition, mesh_source, neighbours, read_gmsh
 from .simplex import cell_geometry
 
 
-def describe(case, ranks):
-    """Rank 0: the report (text); raises RunError / CaseError on a problem."""
+def describe(case, ranks, allow_geo=False):
+    """Rank 0: the report (text); raises RunError / CaseError on a problem.  allow_geo:
+    mesh.read_gmsh."""
     path = mesh_source(case)
-    gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"])
+    gm = read_gmsh(path, case["mesh"]["size_factor"], case["mesh"]["max_cells"], allow_geo)
     check_names(gm.names, case, path)
     d = gm.dim
     check_dimension(case, d, repr(path))

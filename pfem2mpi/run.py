@@ -1,4 +1,5 @@
 """A whole run: mesh, solver, time loop with forces and progress, run directory, summary."""
+import errno
 import os
 import signal
 import time
@@ -75,8 +76,9 @@ class Stopper:
 def test_hook():
     """PFEM2MPI_TEST_HOOK=name:step[:rank] provokes faults in the tests: kill_in_checkpoint
     (SIGKILL in the middle of the checkpoint written at that step), signal (SIGTERM to itself
-    after that step), raise (an exception on that rank after that step), nan (a NaN velocity on
-    that rank after that step)."""
+    after that step), raise (an exception on that rank after that step), disk_full (a failed
+    write, OSError ENOSPC, on that rank after that step), nan (a NaN velocity on that rank
+    after that step)."""
     spec = os.environ.get("PFEM2MPI_TEST_HOOK", "")
     if not spec:
         return None
@@ -84,20 +86,25 @@ def test_hook():
     return parts[0], int(parts[1]), int(parts[2]) if len(parts) > 2 else 0
 
 
-def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall_time=None):
+def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall_time=None,
+        allow_geo=False, overwrite=False):
     """Run `case` (from the checkpoint `restart`, a path or 'latest', if given); writes the run
-    directory and returns the summary dict (every rank)."""
+    directory and returns the summary dict (every rank).  allow_geo: mesh.read_gmsh; overwrite:
+    io.claim (a new run in a directory that holds one is refused without it)."""
     wall0 = time.perf_counter()
     say = (lambda *a: None) if quiet else (lambda *a: log(comm, *a))
     if restart is not None:      # check the checkpoint before anything is written
         ck_path, ck_attrs = checkpoint.open_checkpoint(comm, restart, out_dir, case)
-    on_root(comm, io.check_writable, out_dir)
+    continuing = comm.bcast(restart is not None and on_root(comm, checkpoint.belongs_to, ck_path,
+                                                            out_dir))
+    on_root(comm, io.claim, out_dir, continuing, overwrite)
     warmup(comm)
     if comm.rank == 0:
         import gmsh  # noqa: F401  (rank 0 reads the mesh: the library, ~50 MB resident, is start-up)
     rss0 = rss_mb()
     # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
-    mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None)
+    mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None,
+                     allow_geo=allow_geo)
     if mesh.dim == 3:
         r = rss_mb()
         warmup(comm, 3)
@@ -107,7 +114,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     try:
         summary = march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
                         ck_path if restart is not None else None,
-                        ck_attrs if restart is not None else None, max_wall_time)
+                        ck_attrs if restart is not None else None, max_wall_time,
+                        replace=overwrite and not continuing)
     except RunError:            # raised on every rank together: the clean-up is collective too
         solver.ops.destroy()
         raise
@@ -233,11 +241,11 @@ def last_step(case, s, dt, max_steps):
 
 
 def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,
-          max_wall_time):
-    """The initial (or restored) state, the run directory's logs, the time loop and the
-    summary."""
+          max_wall_time, replace=False):
+    """The initial (or restored) state, the run directory's logs (replace: an earlier run's
+    files removed first, io.prepare), the time loop and the summary."""
     s, hist = starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say)
-    on_root(comm, io.prepare, out_dir, case)
+    on_root(comm, io.prepare, out_dir, case, replace)
     say(f"pfem2mpi: {case['name']}: {mesh.n_cells} cells, {mesh.n_nodes} nodes, "
         f"{comm.allreduce(len(s.parts))} particles, {comm.size} rank(s), dt = {solver.dt}")
     rec = Records(comm, case, mesh, out_dir, hist)
@@ -300,6 +308,9 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
                 os.kill(os.getpid(), signal.SIGTERM)
             if provoked("raise"):
                 raise RuntimeError(f"test hook: rank {comm.rank} raises after step {s.step}")
+            if provoked("disk_full"):         # as a write of this rank's would fail
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC),
+                              os.path.join(out_dir, "steps.csv"))
             stopped = stopper.check(time.perf_counter() - t_step, ck_seconds)
             if (ck["every"] and s.step % ck["every"] == 0) or stopped:
                 save()

@@ -265,6 +265,78 @@ def test_checkpoint_of_another_mesh(base, tmp_path, n):
     assert "written for another mesh" in r.stderr, r.stderr[-2000:]
 
 
+def _damaged(src, dst, edit):
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        edit(f)
+    return dst
+
+
+DAMAGE = {
+    # one value's last bit: h5py reads it, only the checksum sees it
+    "one bit": (lambda f: f["particles/x"].__setitem__(
+        (7, 1), np.frombuffer((np.frombuffer(f["particles/x"][7, 1].tobytes(), np.uint64) ^ 1).tobytes())[0]),
+        "particles/x does not match the checksum it was written with"),
+    "NaN velocity": (lambda f: f["nodes/velocity"].__setitem__((5, 0), np.nan),
+                     "nodes/velocity does not match the checksum"),
+    "negative cell": (lambda f: f["particles/cell"].__setitem__(0, -5),
+                      "particles/cell does not match the checksum"),
+    # without checksums (as written before 2026-12-21): the contents are still checked
+    "NaN, no checksums": (lambda f: (f["nodes/velocity"].__setitem__((5, 0), np.nan),
+                                     f.__delitem__("checksums")),
+                          "nodes/velocity holds values that are not finite"),
+    "cell beyond the mesh, no checksums": (lambda f: (f["particles/cell"].__setitem__(-1, 10 ** 9),
+                                                      f.__delitem__("checksums")),
+                                           "particle cells outside the mesh's 0 .. "),
+}
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 3])
+@pytest.mark.parametrize("what", sorted(DAMAGE))
+def test_damaged_checkpoint_contents_are_refused(reference, base, tmp_path, what, n):
+    """A checkpoint that h5py reads but whose data changed after it was written (checked on
+    another rank count than it was written on), or that holds no state, ends the restart with
+    one message before the run directory gets any file."""
+    edit, message = DAMAGE[what]
+    path = _damaged(ckpt(reference[2], N), tmp_path / "damaged.h5", edit)
+    out = tmp_path / "out"
+    r = run(n, out, "--restart", str(path), check=False)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert message in r.stderr and r.stderr.count("error:") == 1, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    assert os.listdir(out) == []
+
+
+@pytest.mark.mpi
+def test_checksums_are_partition_independent(reference, base, tmp_path):
+    """The checksums of the same state written on 1 and 2 ranks are equal (the data is)."""
+    with h5py.File(ckpt(reference[1], N)) as a, h5py.File(ckpt(reference[2], N)) as b:
+        sa, sb = dict(a["checksums"].attrs), dict(b["checksums"].attrs)
+        assert sorted(sa) == sorted(sb) == sorted(
+            ["nodes/acceleration_prev", "nodes/pressure", "nodes/velocity", "nodes/velocity_prev",
+             "particles/cell", "particles/pid", "particles/v", "particles/x"])
+        same = [k for k in sa if np.array_equal(a[k][...], b[k][...])]
+        assert "particles/pid" in same and "particles/cell" in same
+        for k in same:
+            assert sa[k] == sb[k], k
+
+
+def test_checksum_by_hand():
+    """h5.checksum: sum of bits(value) (2 k + 1) mod 2^64 over the elements k, any split."""
+    from mpi4py import MPI
+    from pfem2mpi import h5
+    a = np.array([[1.0, -2.5], [3.25, 0.0]])
+    bits = a.ravel().view(np.uint64).astype(object)
+    want = sum(int(b) * (2 * k + 1) for k, b in enumerate(bits)) % 2 ** 64
+    assert h5.checksum(MPI.COMM_SELF, a, 0) == want
+    # rows 1.. as a block starting at row 1 of the same dataset: its own share
+    share = sum(int(b) * (2 * k + 1) for k, b in enumerate(bits) if k >= 2) % 2 ** 64
+    assert h5.checksum(MPI.COMM_SELF, a[1:], 1) == share
+    ints = np.array([3, -1], dtype=np.int32)
+    assert h5.checksum(MPI.COMM_SELF, ints, 0) == (3 * 1 + (2 ** 64 - 1) * 3) % 2 ** 64
+
+
 @pytest.mark.mpi
 def test_exact_continuation_trapezoidal(base):
     """The trapezoidal pressure gradient keeps no state beyond the checkpoint's (1 rank: bitwise)."""

@@ -83,10 +83,37 @@ def test_override_and_defaults(tmp_path):
     (["initial.velocity=[0, 0, 0]"], "boundary.lid.velocity has 2 components but initial.velocity has 3"),
     (["forces.pressure_points=[[0.1, 'a']]"], "forces.pressure_points[0] = [0.1, 'a']: expected [x, y] or [x, y, z] (numbers)"),
     (["forces.reference_area=0"], "forces.reference_area must be positive"),
+    # non-finite numbers (TOML's inf, and 1e400, which reads as inf): refused before any run
+    (["time.end=inf"], "time.end = inf: expected a finite number"),
+    (["time.dt=inf"], "time.dt = inf: expected a finite number"),
+    (["fluid.density=1e400"], "fluid.density = inf: expected a finite number"),
+    (["fluid.viscosity=-inf"], "fluid.viscosity = -inf: expected a finite number"),
+    (["time.max_steps=-1"], "time.max_steps = -1: must be >= 0"),
+    (["mesh.size_factor=0"], "mesh.size_factor = 0.0: must be positive"),
+    (["name=5"], "name = 5: expected a short name"),
+    (["name='../../escaped'"], "name = '../../escaped': expected a short name"),
+    (['name="a\\nb"'], "name = 'a\\nb': expected a short name"),   # a newline
+    (["reference.cd_mean=0"], "reference.cd_mean = 0: expected a non-zero number or an interval"),
+    (["reference.cd_mean=[1]"], "reference.cd_mean = [1]: expected"),
+    (["reference.cd_mean=['a', 'b']"], "reference.cd_mean = ['a', 'b']: expected"),
+    (["reference.cd_mean=[2, 1]"], "reference.cd_mean = [2, 1]: expected"),
+    (["boundary.lid.pressure=0"], "boundary.lid: gives both 'velocity' and 'pressure'"),
 ])
 def test_bad_values_name_the_problem(tmp_path, override, message):
     with pytest.raises(CaseError, match=re.escape(message)):
         load_case(write(tmp_path, BASE), override)
+
+
+def test_good_reference_values_pass(tmp_path):
+    case = load_case(write(tmp_path, BASE), ["reference.cd_max=[3.22, 3.24]", "reference.st=0.3"])
+    assert case["reference"] == {"cd_max": [3.22, 3.24], "st": 0.3}
+
+
+def test_generator_parameters_must_be_numbers(tmp_path):
+    from pfem2mpi import geometry
+    with pytest.raises(ValueError, match=re.escape("cavity: parameter 'size' = 'abc': expected a finite number")):
+        geometry.generate("cavity", {"size": "abc"}, str(tmp_path / "x.msh"))
+    assert not os.listdir(tmp_path)
 
 
 def test_malformed_and_missing_files(tmp_path):

@@ -118,6 +118,25 @@ BAD = {
                        "1 <= min <= max <= 3"),
     "output folder not writable": (CAVITY, None, ["--out", "<file>/sub"], "cannot be written"),
     "mistyped option": (CAVITY, None, ["--stesp", "3"], "unrecognised option(s) --stesp"),
+    "non-finite end": (CAVITY, None, ["--set", "time.end=inf"], "time.end = inf: expected a finite number"),
+    "huge density": (CAVITY, None, ["--set", "fluid.density=1e400"],
+                     "fluid.density = inf: expected a finite number"),
+    "zero reference": (CAVITY, None, ["--set", "reference.cd_mean=0"],
+                       "reference.cd_mean = 0: expected a non-zero number or an interval"),
+    "velocity and pressure": (CAVITY, None, ["--set", "boundary.lid.pressure=0"],
+                              "boundary.lid: gives both 'velocity' and 'pressure'"),
+    "name that is a path": (CAVITY, None, ["--set", "name='../../up'"], "name = '../../up': expected"),
+    "bad PETSc option": (CAVITY, None, ["--set", "solver.petsc_options.vel_pc_type='bogus'"],
+                         "the viscous solver (vel_) cannot be set up: Unable to find requested PC "
+                         "type bogus"),
+    # gmsh runs a .geo file's commands (SystemCall: the shell), and a file of an unknown kind
+    # as .geo: refused unless the command line says --allow-geo
+    ".geo script": (edit(SQUARE, 'file = "square.msh"', 'file = "evil.geo"'),
+                    {"evil.geo": 'SystemCall "touch ESCAPED";\n'}, [],
+                    "is a gmsh script (.geo), which can run shell commands (SystemCall)"),
+    "script of another kind": (edit(SQUARE, 'file = "square.msh"', 'file = "evil.txt"'),
+                               {"evil.txt": 'SystemCall "touch ESCAPED";\n'}, [],
+                               "is not a gmsh .msh file"),
 }
 
 
@@ -146,7 +165,10 @@ def prepare(tmp_path, what):
         case.write_bytes(case_text)
     elif case_text is not None:
         case.write_text(case_text)
-    if mesh_text is not None:
+    if isinstance(mesh_text, dict):
+        for name, text in mesh_text.items():
+            (tmp_path / name).write_text(text)
+    elif mesh_text is not None:
         (tmp_path / "square.msh").write_text(mesh_text)
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
@@ -173,11 +195,49 @@ def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
     assert "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("what", ["inverted element", "zero dt", "boundary not in mesh"])
+@pytest.mark.parametrize("what", ["inverted element", "zero dt", "boundary not in mesh", ".geo script"])
 def test_check_command_reports_the_same_problems(tmp_path, what):
     case, extra, message = prepare(tmp_path, what)
     r = mpirun(1, ["check", str(case)], timeout=3 * BOUND)
     assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
+
+
+def test_negative_steps_refused(tmp_path):
+    (tmp_path / "case.toml").write_text(CAVITY)
+    r = mpirun(1, [str(tmp_path / "case.toml"), "--out", str(tmp_path / "out"), "--steps", "-1"],
+               timeout=3 * BOUND)
+    assert r.returncode == 2 and "argument --steps: -1: expected a number of steps >= 0" in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def _files(d):
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_a_new_run_keeps_an_earlier_one_in_its_folder(tmp_path, n):
+    """A second run into a run folder is refused and leaves it as it was (its checkpoints would
+    outrank the new ones, and its logs would be cut); --overwrite replaces it; --restart latest
+    continues it."""
+    (tmp_path / "case.toml").write_text(CAVITY + "[checkpoint]\nevery = 2\n")
+    out = tmp_path / "out"
+    base = [str(tmp_path / "case.toml"), "--out", str(out), "--quiet"]
+    r = mpirun(n, base + ["--steps", "4"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    before = _files(out)
+    assert {"checkpoints/ckpt_00000002.h5", "checkpoints/ckpt_00000004.h5", "steps.csv"} <= set(before)
+    r = mpirun(n, base + ["--steps", "1"], timeout=3 * BOUND)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "holds an earlier run (case.toml, steps.csv" in r.stderr and "--overwrite" in r.stderr
+    assert r.stderr.count("error:") == 1 and "Traceback" not in r.stderr
+    assert _files(out) == before
+    r = mpirun(n, base + ["--steps", "1", "--overwrite"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(os.listdir(out / "checkpoints")) == ["ckpt_00000001.h5"]
+    assert len((out / "steps.csv").read_text().splitlines()) == 1 + 1     # header, 1 step
+    r = mpirun(n, base + ["--steps", "2", "--restart", "latest"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(os.listdir(out / "checkpoints")) == ["ckpt_00000002.h5", "ckpt_00000003.h5"]
 
 
 @pytest.mark.parametrize("n", [1, 2])
@@ -286,6 +346,27 @@ def test_exception_on_one_rank_ends_the_job_with_its_traceback(tmp_path):
     assert r.returncode != 0
     assert "Traceback (most recent call last)" in r.stderr
     assert "RuntimeError: test hook: rank 1 raises after step 3" in r.stderr
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("rank", [0, 1])
+def test_failed_write_on_one_rank_ends_the_job_with_one_line(tmp_path, rank):
+    """A write that fails on one rank (here a full disk, provoked) ends every rank with exit
+    status 2 and one line naming it; the checkpoint written before is complete."""
+    out = tmp_path / "run"
+    t0 = time.perf_counter()
+    r = mpirun(2, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "50",
+                         "--set", "checkpoint.every=2"],
+               env={"PFEM2MPI_TEST_HOOK": f"disk_full:3:{rank}"}, timeout=3 * BOUND)
+    assert time.perf_counter() - t0 < BOUND
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert f"pfem2mpi: error: rank {rank}: a write failed: No space left on device: " in r.stderr
+    assert r.stderr.count("error:") == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert sorted(os.listdir(out / "checkpoints")) == ["ckpt_00000002.h5"]
+    r = mpirun(2, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "1",
+                         "--restart", "latest"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "summary.json").read_text())["steps"] == 3
 
 
 def test_error_line_is_one_write_after_stdout(monkeypatch):

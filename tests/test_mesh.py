@@ -238,13 +238,13 @@ def test_geo_files_are_counted_right_before_meshing(tmp_path, extra, size, cells
     files, whose count does not follow gmsh's size factor, are not refused."""
     path = tmp_path / "m.geo"
     path.write_text(GEO.replace("SIZE", str(size)) + extra)
-    gm = read_gmsh(str(path), 1.0, 5_000_000)
+    gm = read_gmsh(str(path), 1.0, 5_000_000, allow_geo=True)
     if cells is not None:
         assert len(gm.cells) == cells
     else:
         assert 4000 < len(gm.cells) < 8000        # about 2 / (0.433 * 0.02^2) = 5,800
     with pytest.raises(RunError, match="more than mesh.max_cells = 100"):
-        read_gmsh(str(path), 1.0, 100)
+        read_gmsh(str(path), 1.0, 100, allow_geo=True)
 
 
 @pytest.mark.timeout(120)     # a hang guard: meshing 2e10 triangles would take days
@@ -252,4 +252,27 @@ def test_a_geo_file_with_a_size_typo_is_refused_before_meshing(tmp_path):
     path = tmp_path / "m.geo"
     path.write_text(GEO.replace("SIZE", "1e-5"))
     with pytest.raises(RunError, match=r"would have about 2\.\d+e\+10 triangles"):
-        read_gmsh(str(path), 1.0, 5_000_000)     # (about 0.3 s: the estimate, not the mesh)
+        read_gmsh(str(path), 1.0, 5_000_000, allow_geo=True)   # (about 0.3 s: the estimate)
+
+
+def test_no_mesh_file_runs_gmsh_script(tmp_path):
+    """gmsh runs .geo commands (SystemCall: shell commands), parses a file of an unknown kind as
+    .geo and merges a FILE.opt beside the file it opens: none of these may run unless the
+    command line allows .geo files, and a .msh is read through a private link (no .opt)."""
+    from pfem2mpi import geometry
+    marker = tmp_path / "RAN"
+    script = f'SystemCall "touch {marker}";\n'
+    good = tmp_path / "good.msh"
+    geometry.generate("cavity", {"size": 0.25, "wall_size": 0.25}, str(good))
+    (tmp_path / "good.msh.opt").write_text(script)       # merged by gmsh.open("good.msh")
+    gm = read_gmsh(str(good))
+    assert len(gm.cells) > 0 and not marker.exists()
+    (tmp_path / "evil.geo").write_text(script)
+    with pytest.raises(RunError, match=r"is a gmsh script \(\.geo\), which can run shell commands"):
+        read_gmsh(str(tmp_path / "evil.geo"))
+    (tmp_path / "evil.txt").write_text(script)
+    (tmp_path / "evil2.msh").write_text(script)
+    for name in ("evil.txt", "evil2.msh"):
+        with pytest.raises(RunError, match=r"is not a gmsh \.msh file .* the first line is b'SystemCall"):
+            read_gmsh(str(tmp_path / name))
+    assert not marker.exists()

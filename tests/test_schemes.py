@@ -55,7 +55,7 @@ progress_every = 1000
 def test_poiseuille_held_at_large_cfl(tmp_path, scheme):
     (tmp_path / "channel.geo").write_text(GEO)
     (tmp_path / "case.toml").write_text(CASE.replace("{scheme}", scheme))
-    r = mpirun(2, [str(tmp_path / "case.toml"), "--out", str(tmp_path / "run"), "--quiet"],
+    r = mpirun(2, [str(tmp_path / "case.toml"), "--out", str(tmp_path / "run"), "--quiet", "--allow-geo"],
                env={"PFEM2MPI_CACHE": str(tmp_path / "cache")})
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
