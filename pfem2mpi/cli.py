@@ -1,6 +1,7 @@
 """Command line: `python -m pfem2mpi CASE.toml [--out DIR] [--set section.key=value ...]` runs a
 case; `python -m pfem2mpi check CASE.toml` validates it and says what a run would do."""
 import argparse
+import difflib
 import os
 import sys
 
@@ -117,6 +118,13 @@ def main(argv=None):
     typos = [a for a in petsc_args if a.startswith("--")]
     if typos:      # PETSc options have one dash: a double-dash unknown is a mistyped option
         p.error(f"unrecognised option(s) {' '.join(typos)}")
+    ours = [o.lstrip("-") for a in p._actions for o in a.option_strings if o.startswith("--")]
+    for a in petsc_args:          # -stepz 5: one of ours with one dash, PETSc's otherwise
+        if a.startswith("-") and not a.startswith("--") and not a[1:2].isdigit():
+            near = difflib.get_close_matches(a.lstrip("-"), ours, n=1, cutoff=0.75)
+            if near:
+                p.error(f"unrecognised option {a}: did you mean --{near[0]}? (options with one "
+                        "dash go to PETSc)")
     # PETSc options (-vel_pc_type ..., -log_view) go to PETSc
     import petsc4py
     petsc4py.init([sys.argv[0]] + petsc_args)
@@ -127,6 +135,9 @@ def main(argv=None):
 
     comm = MPI.COMM_WORLD
     abort_on_exception(comm)
+    if comm.rank > 0:        # only rank 0 prints: numpy's warnings (overflow in a blow-up) once
+        import warnings
+        warnings.simplefilter("ignore", RuntimeWarning)
     try:
         case = on_root(comm, load_case, args.case, args.set)
         case = comm.bcast(case, root=0)

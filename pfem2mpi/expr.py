@@ -36,7 +36,7 @@ UNARY = {ast.USub: operator.neg, ast.UAdd: operator.pos}
 COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge,
            ast.Eq: operator.eq, ast.NotEq: operator.ne}
 MAX_LENGTH = 2000       # characters: a boundary formula, not a program
-MAX_DEPTH = 60          # nesting of operations and calls
+MAX_DEPTH = 200         # nesting of operations and calls (each term of a flat sum is a level)
 
 
 class ExpressionError(ValueError):

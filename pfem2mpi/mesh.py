@@ -170,8 +170,9 @@ def _read_gmsh(path, shown, size_factor, max_cells):
         blocks = []
         for etype, _, enodes in zip(*gmsh.model.mesh.getElements(dim=d)):
             if etype != simplex.GMSH_CELL[d]:
+                kind = gmsh.model.mesh.getElementProperties(etype)[0]
                 raise RunError(f"mesh {shown!r}: only {d + 1}-node {cell_name}s are supported, found "
-                               f"gmsh element type {etype}")
+                               f"{kind} elements (gmsh element type {etype})")
             blocks.append(enodes.reshape(-1, d + 1))
         if not blocks:
             raise RunError(f"mesh {shown!r} holds no triangles or tetrahedra")

@@ -105,9 +105,11 @@ def test_long_and_deep_expressions_are_refused_not_crashing():
 
 def test_deep_nesting_and_huge_literals_are_refused_at_the_check():
     """Both passed the check and then crashed the evaluation (RecursionError, OverflowError)."""
-    for text, why in [(("sin(" + "----") * 180 + "x" + ")" * 180, "nested more than 60 deep"),
+    for text, why in [(("sin(" + "----") * 180 + "x" + ")" * 180, "nested more than 200 deep"),
                       ("1" + "0" * 400, "too large for a float")]:
         with pytest.raises(CaseError, match=why):
             check_expression(text, "case.toml: initial.velocity[0]")
-    deep = "sin(" * 59 + "x" + ")" * 59           # within the limit: evaluates
+    deep = "sin(" * 199 + "x" + ")" * 199         # within the limit: evaluates
     assert np.allclose(evaluate(deep, X, Y, 0.0)[0], 0.0)
+    flat = "+".join(["x"] * 150)                   # a flat sum nests one level a term
+    assert np.allclose(evaluate(flat, X, Y, 0.0), 150 * np.asarray(X))

@@ -118,6 +118,8 @@ BAD = {
                        "1 <= min <= max <= 3"),
     "output folder not writable": (CAVITY, None, ["--out", "<file>/sub"], "cannot be written"),
     "mistyped option": (CAVITY, None, ["--stesp", "3"], "unrecognised option(s) --stesp"),
+    "one-dash typo": (CAVITY, None, ["-stepz", "3"],
+                      "unrecognised option -stepz: did you mean --steps? (options with one dash go to PETSc)"),
     "non-finite end": (CAVITY, None, ["--set", "time.end=inf"], "time.end = inf: expected a finite number"),
     "huge density": (CAVITY, None, ["--set", "fluid.density=1e400"],
                      "fluid.density = inf: expected a finite number"),

@@ -276,3 +276,27 @@ def test_no_mesh_file_runs_gmsh_script(tmp_path):
         with pytest.raises(RunError, match=r"is not a gmsh \.msh file .* the first line is b'SystemCall"):
             read_gmsh(str(tmp_path / name))
     assert not marker.exists()
+
+
+def test_other_elements_are_named(tmp_path):
+    """A quadrilateral mesh is refused with the element's name, not only gmsh's type number."""
+    import gmsh
+    path = str(tmp_path / "quads.msh")
+    gmsh.initialize(readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.occ.addRectangle(0, 0, 0, 1, 1)
+        gmsh.model.occ.synchronize()
+        gmsh.model.addPhysicalGroup(2, [1], 1)
+        gmsh.model.setPhysicalName(2, 1, "fluid")
+        gmsh.model.addPhysicalGroup(1, [1, 2, 3, 4], 2)
+        gmsh.model.setPhysicalName(1, 2, "walls")
+        gmsh.option.setNumber("Mesh.RecombineAll", 1)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 0.5)
+        gmsh.model.mesh.generate(2)
+        gmsh.write(path)
+    finally:
+        gmsh.finalize()
+    with pytest.raises(RunError, match=r"only 3-node triangles are supported, found Quadrilateral 4 "
+                                       r"elements \(gmsh element type 3\)"):
+        read_gmsh(path)
