@@ -38,7 +38,9 @@ fi
 
 args=("$CASE" --out "$OUT")
 [[ -n "$secs" && $secs -gt 60 ]] && args+=(--max-wall-time "$secs")
-ls "$OUT"/checkpoints/ckpt_*.h5 >/dev/null 2>&1 && args+=(--restart latest)
+# continue from the newest checkpoint; without one (a first job, or one that died before its
+# first checkpoint) start afresh, replacing what such a job left
+if ls "$OUT"/checkpoints/ckpt_*.h5 >/dev/null 2>&1; then args+=(--restart latest); else args+=(--overwrite); fi
 
 echo "pfem2mpi on $SLURM_NTASKS ranks: ${args[*]} $*"
 set +e

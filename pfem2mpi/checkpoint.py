@@ -310,6 +310,16 @@ def check_contents(comm, path, blocks, sums, lo, plo, n_cells):
     """Collective: the blocks read from checkpoint `path` are what was written (checksums, when
     the file has them) and hold a state (finite fields, particle cells of the mesh); a damaged
     file ends the run here, before the run directory is written."""
+    shapes = {k: (a.dtype.kind, a.shape[1:]) for k, a in blocks.items()}
+    d = shapes["nodes/velocity"][1]
+    want = {"nodes/velocity": ("f", d), "nodes/pressure": ("f", ()), "nodes/velocity_prev": ("f", d),
+            "nodes/acceleration_prev": ("f", d), "particles/x": ("f", d), "particles/v": ("f", d),
+            "particles/pid": ("i", ()), "particles/cell": ("i", ())}
+    kinds_ok = all(shapes[k] == want[k] for k in want) and d in ((2,), (3,))
+    lengths_ok = (len({len(blocks[k]) for k in blocks if k.startswith("nodes/")}) == 1
+                  and len({len(blocks[k]) for k in blocks if k.startswith("particles/")}) == 1)
+    check_all(comm, kinds_ok and lengths_ok, f"checkpoint {path!r} is damaged: its datasets do not "
+                                             "have the types and shapes of a checkpoint")
     for name in sorted(blocks):                # the same order on every rank (collectives)
         if name in sums:
             got = h5.checksum(comm, blocks[name], plo if name.startswith("particles/") else lo)

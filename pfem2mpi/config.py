@@ -144,11 +144,21 @@ def apply_overrides(raw, overrides):
     return raw
 
 
+def finite_number(v):
+    """A finite int or float (not bool); an integer too large for a float is not."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
 def _typed(value, typ, where):
     if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        if not math.isfinite(value):
-            raise CaseError(f"{where} = {value!r}: expected a finite number")
-        return float(value)
+        if finite_number(value):
+            return float(value)
+        raise CaseError(f"{where} = {value!r}: expected a finite number")
     if typ is int and isinstance(value, int) and not isinstance(value, bool):
         return value
     if typ in (str, bool, list, dict) and isinstance(value, typ):
@@ -166,7 +176,7 @@ def check_expression(expr, where):
     """A number, or an expression of the documented forms (pfem2mpi.expr); raise CaseError
     naming the key, the value and the offending token otherwise."""
     if isinstance(expr, (int, float)) and not isinstance(expr, bool):
-        if not math.isfinite(expr):
+        if not finite_number(expr):
             raise CaseError(f"{where} = {expr!r}: expected a finite number")
         return
     if not isinstance(expr, str):
@@ -188,8 +198,7 @@ def check_name(name, source):
 
 def check_reference(ref, source):
     """[reference]: each published value a finite non-zero number or an interval [low, high]."""
-    def finite(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    finite = finite_number
     for k, v in ref.items():
         if finite(v) and v != 0:
             continue

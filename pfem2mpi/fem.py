@@ -432,7 +432,7 @@ def direct_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
     else:
         pc.setType("cholesky")
         pc.setFactorSolverType("mumps")
-    ksp.setFromOptions()
+    from_options(ksp, prefix)
     ksp.setUp()
     return ksp
 
@@ -459,13 +459,13 @@ def default_iterative(prefix, dim, rows):
     return not chosen and limit is not None and rows > limit
 
 
-def constant_solver(comm, A, prefix, dim):
-    """The solver of a constant system (_constant_solver); a PETSc error in its set-up (a bad
-    -<prefix> option or solver.petsc_options entry: the same on every rank) is a RunError naming
-    it."""
+def from_options(ksp, prefix):
+    """ksp.setFromOptions(); a PETSc error there (a -<prefix> option or solver.petsc_options entry
+    PETSc refuses: the same options, so the same error, on every rank) is a RunError naming it.
+    (Errors of the set-up itself, a factorisation's, may be one rank's: those abort the job.)"""
     from .parallel import RunError
     try:
-        return _constant_solver(comm, A, prefix, dim)
+        ksp.setFromOptions()
     except PETSc.Error as e:
         lines = [ln.split("] ", 1)[-1].strip() for ln in str(e).splitlines() if ln.strip()]
         reason = next((ln for ln in reversed(lines) if not ln.startswith("error code")), lines[-1])
@@ -474,7 +474,7 @@ def constant_solver(comm, A, prefix, dim):
                        f"-{prefix}... options and solver.petsc_options") from None
 
 
-def _constant_solver(comm, A, prefix, dim):
+def constant_solver(comm, A, prefix, dim):
     """The solver of a constant system: direct_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
     the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
     PETSc's smoothed-aggregation GAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
@@ -488,7 +488,7 @@ def _constant_solver(comm, A, prefix, dim):
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
-    ksp.setFromOptions()
+    from_options(ksp, prefix)
     ksp.setUp()
     for k in added:     # the choice is this solver's: later calls must not see it as the user's
         opts.delValue(k)

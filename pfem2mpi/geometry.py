@@ -23,6 +23,8 @@ import os
 import gmsh
 import numpy as np
 
+from .config import finite_number
+
 # --------------------------------------------------------------------------
 # helpers
 
@@ -39,9 +41,8 @@ def _params(kind, params, **defaults):
     p = {**defaults, **params}
     for key, value in params.items():
         default = defaults[key]
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if isinstance(default, (int, float)) and not isinstance(default, bool) and not (
-                number and math.isfinite(value)):
+        numeric = default is None or (isinstance(default, (int, float)) and not isinstance(default, bool))
+        if numeric and value is not None and not finite_number(value):
             raise ValueError(f"{kind}: parameter {key!r} = {value!r}: expected a finite number")
         if key.endswith("size") and value is not None and not value > 0:
             raise ValueError(f"{kind}: parameter {key!r} must be > 0, got {value!r}")

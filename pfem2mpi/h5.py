@@ -81,7 +81,7 @@ def checksum(comm, data, lo):
     Catches a damaged block of a checkpoint that h5py still reads (a flipped byte of data)."""
     a = np.asarray(data)
     width = int(np.prod(a.shape[1:], dtype=np.int64))
-    total = np.uint64(0)
+    total = np.zeros(1, dtype=np.uint64)      # (an array: its sums wrap without a warning)
     for r0 in range(0, len(a), CHECKSUM_ROWS):
         rows = a[r0:r0 + CHECKSUM_ROWS].reshape(-1, width)
         if rows.dtype == np.float64:
@@ -90,7 +90,7 @@ def checksum(comm, data, lo):
             bits = rows.astype(np.int64).view(np.uint64)
         k = np.arange((lo + r0) * width, (lo + r0 + len(rows)) * width, dtype=np.uint64)
         total += np.sum(bits.ravel() * (k * np.uint64(2) + np.uint64(1)), dtype=np.uint64)
-    out = np.array([total], dtype=np.uint64)
+    out = total
     from mpi4py import MPI
     comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
     return int(out[0])

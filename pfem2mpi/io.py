@@ -38,32 +38,56 @@ RUN_FILES = ("case.toml", "steps.csv", "pressure.csv", "summary.json", "fields.h
 
 
 def earlier_run(out_dir):
-    """The files of a run already in out_dir (names relative to it)."""
+    """The files of a run already in out_dir (names relative to it); empty if it holds none
+    but a case.toml (which may be a case file kept there)."""
     found = [f for f in RUN_FILES if os.path.exists(os.path.join(out_dir, f))]
     for pattern in ("forces_*.csv", os.path.join("checkpoints", "ckpt_*.h5*")):
         found += sorted(os.path.relpath(p, out_dir) for p in glob.glob(os.path.join(out_dir, pattern)))
-    return found
+    return [] if found in ([], ["case.toml"]) else found
 
 
-def claim(out_dir, continuing, overwrite):
-    """Create the run directory (rank 0), before anything else of a run.  A new run (not one
-    that continues a checkpoint of its own) does not write over an earlier one (its checkpoints
-    would outrank the new ones, its logs would be cut): refused unless `overwrite`, and then
-    prepare removes the earlier run's files once the starting state is read."""
+def later_checkpoints(out_dir, step):
+    """The complete checkpoints of out_dir after `step` (names relative to it; a .tmp of a
+    killed write is not one, and the next checkpoint write removes it)."""
+    out = []
+    for p in sorted(glob.glob(os.path.join(out_dir, "checkpoints", "ckpt_*.h5"))):
+        digits = os.path.basename(p)[len("ckpt_"):].split(".")[0]
+        if digits.isdigit() and int(digits) > step:
+            out.append(os.path.relpath(p, out_dir))
+    return out
+
+
+def claim(out_dir, overwrite, case_file=None, continue_step=None):
+    """Create the run directory (rank 0), before anything else of a run; returns the files that
+    prepare removes once the starting state is read.  A new run does not write over an earlier
+    one (its checkpoints would outrank the new ones, its logs would be cut): refused unless
+    `overwrite`, which removes the earlier run's files.  A restart from step `continue_step` of
+    the folder's own checkpoints removes its checkpoints after that step (the rows and fields
+    after it are dropped too: that stretch is run again), so that none outranks the new ones.
+    The case file itself is never the run's case.toml (which the run replaces with the resolved
+    case)."""
     check_writable(out_dir)
-    found = [] if continuing else earlier_run(out_dir)
+    mine = os.path.join(out_dir, "case.toml")
+    if case_file and os.path.isfile(case_file) and os.path.exists(mine) and os.path.samefile(case_file, mine):
+        raise RunError(f"the case file {case_file!r} is the output folder's case.toml, which a run "
+                       "replaces with the resolved case: give another --out")
+    if continue_step is not None:
+        return later_checkpoints(out_dir, continue_step)
+    found = earlier_run(out_dir)
     if found and not overwrite:
         shown = ", ".join(found[:4]) + (f" and {len(found) - 4} more" if len(found) > 4 else "")
         raise RunError(f"the output folder {out_dir!r} holds an earlier run ({shown}): continue it "
                        "with --restart latest, give another --out, or add --overwrite to replace it")
+    return found
 
 
-def prepare(out_dir, case, replace=False):
-    """Check the run directory and write the resolved case into it (rank 0); replace: first
-    remove an earlier run's files (only those: RUN_FILES, forces_*.csv, checkpoints/ckpt_*)."""
+def prepare(out_dir, case, remove=()):
+    """Check the run directory, remove the files `remove` (claim's) and write the resolved case
+    into it (rank 0)."""
     check_writable(out_dir)
-    for f in earlier_run(out_dir) if replace else []:
-        os.remove(os.path.join(out_dir, f))
+    for f in remove:
+        if os.path.exists(os.path.join(out_dir, f)):
+            os.remove(os.path.join(out_dir, f))
     write_atomic(os.path.join(out_dir, "case.toml"), to_toml(case))
 
 

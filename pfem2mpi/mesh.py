@@ -112,10 +112,10 @@ def check_mesh_file(path, allow_geo=False):
                        "trust it")
     try:
         with open(path, "rb") as f:
-            first = f.readline(64).strip()
+            first = f.readline(64)
     except OSError as e:
         raise RunError(f"mesh file {path!r} cannot be read: {e.strerror or e}") from None
-    if not path.endswith(".msh") or first != b"$MeshFormat":
+    if not path.endswith(".msh") or not first.startswith(b"$MeshFormat"):   # (gmsh's own test)
         raise RunError(f"mesh file {path!r} is not a gmsh .msh file (expected a name ending in "
                        f".msh whose first line is $MeshFormat; the first line is {first[:30]!r})")
 
@@ -125,12 +125,19 @@ def read_gmsh(path, size_factor=1.0, max_cells=None, allow_geo=False):
     meshed here and refused if it would have more than max_cells triangles (check_mesh_file);
     returns a GlobalMesh."""
     check_mesh_file(path, allow_geo)
-    with tempfile.TemporaryDirectory(prefix="pfem2mpi-mesh-") as private:
-        if path.endswith(".msh"):
-            link = os.path.join(private, "mesh.msh")   # (gmsh would merge PATH.opt, not this)
-            os.symlink(os.path.abspath(path), link)
-            return _read_gmsh(link, path, size_factor, max_cells)
+    if not path.endswith(".msh"):
         return _read_gmsh(path, path, size_factor, max_cells)
+    try:
+        private = tempfile.TemporaryDirectory(prefix="pfem2mpi-mesh-")
+        link = os.path.join(private.name, "mesh.msh")     # (gmsh would merge PATH.opt, not this)
+        os.symlink(os.path.abspath(path), link)
+    except OSError:                  # no symbolic links here: refuse a FILE.opt instead
+        if os.path.exists(path + ".opt"):
+            raise RunError(f"mesh file {path!r} has a {os.path.basename(path)}.opt beside it, "
+                           "which gmsh would run as a script: remove or rename it") from None
+        return _read_gmsh(path, path, size_factor, max_cells)
+    with private:
+        return _read_gmsh(link, path, size_factor, max_cells)
 
 
 def _read_gmsh(path, shown, size_factor, max_cells):
@@ -150,7 +157,8 @@ def _read_gmsh(path, shown, size_factor, max_cells):
         try:
             gmsh.open(path)
         except Exception as e:
-            raise RunError(f"mesh file {shown!r} cannot be read by gmsh: {e}") from None
+            raise RunError(f"mesh file {shown!r} cannot be read by gmsh: "
+                           f"{str(e).replace(path, shown)}") from None
         if path.endswith(".geo"):
             from .geometry import TooLarge, generate_mesh
             try:

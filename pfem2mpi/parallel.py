@@ -93,8 +93,8 @@ def abort_on_exception(comm=MPI.COMM_WORLD):
         if issubclass(typ, OSError):
             what = f"{value.strerror}: {value.filename!r}" if value.strerror else str(value)
             sys.stdout.flush()
-            sys.stderr.write(f"pfem2mpi: error: rank {comm.rank}: a write failed: {what} (the "
-                             "outputs and checkpoints written before it are complete)\n")
+            sys.stderr.write(f"pfem2mpi: error: rank {comm.rank}: {what} (the outputs and "
+                             "checkpoints written before it are complete)\n")
             sys.stderr.flush()
             comm.Abort(2)
         default(typ, value, tb)

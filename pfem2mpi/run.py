@@ -97,7 +97,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         ck_path, ck_attrs = checkpoint.open_checkpoint(comm, restart, out_dir, case)
     continuing = comm.bcast(restart is not None and on_root(comm, checkpoint.belongs_to, ck_path,
                                                             out_dir))
-    on_root(comm, io.claim, out_dir, continuing, overwrite)
+    remove = on_root(comm, io.claim, out_dir, overwrite, case.get("source"),
+                     int(ck_attrs["step"]) if continuing else None)
     warmup(comm)
     if comm.rank == 0:
         import gmsh  # noqa: F401  (rank 0 reads the mesh: the library, ~50 MB resident, is start-up)
@@ -114,8 +115,7 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     try:
         summary = march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
                         ck_path if restart is not None else None,
-                        ck_attrs if restart is not None else None, max_wall_time,
-                        replace=overwrite and not continuing)
+                        ck_attrs if restart is not None else None, max_wall_time, remove)
     except RunError:            # raised on every rank together: the clean-up is collective too
         solver.ops.destroy()
         raise
@@ -154,7 +154,9 @@ class Records:
     points, the CFL numbers; the CSV logs (rank 0) and the histories of the summary continue
     those of a restart (hist)."""
 
-    def __init__(self, comm, case, mesh, out_dir, hist):
+    def __init__(self, comm, case, mesh, hist):
+        """Checks the force boundaries and pressure points against the mesh; writes nothing
+        (open_logs does, once the run directory is prepared)."""
         self.comm, self.case = comm, case
         fc = case["forces"]
         d = mesh.dim
@@ -166,11 +168,7 @@ class Records:
         self.probes = (PressureProbes(mesh, fc["pressure_points"], case.get("source", "the case"))
                        if fc["pressure_points"] else None)
         probes = self.probes
-        self.logs = on_root(comm, lambda: dict(
-            {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}"), d) for b in self.bodies},
-            steps=io.StepLog(out_dir, hist.get("steps")),
-            **({"pressure": io.PressureLog(out_dir, len(probes.points), hist.get("pressure"))}
-               if probes else {}))) or {}
+        self.hist, self.dim, self.logs = hist, d, {}
         self.dp_hist = ([(r[1], r[4]) for r in hist.get("pressure", [])]
                         if probes and len(probes.points) == 2 else [])
         icd = io.FORCE_HEADER[d].index("cd")
@@ -179,6 +177,15 @@ class Records:
         cfl_rows = hist.get("steps", np.zeros((0, 5)))
         self.cfl_max = float(np.max(cfl_rows[:, 2])) if len(cfl_rows) else 0.0
         self.cfl_hist = list(cfl_rows[:, 3])
+
+    def open_logs(self, out_dir):
+        """The CSV logs (rank 0), continuing the rows of a restart."""
+        hist, d, probes = self.hist, self.dim, self.probes
+        self.logs = on_root(self.comm, lambda: dict(
+            {f"forces_{b}": io.ForceLog(out_dir, b, hist.get(f"forces_{b}"), d) for b in self.bodies},
+            steps=io.StepLog(out_dir, hist.get("steps")),
+            **({"pressure": io.PressureLog(out_dir, len(probes.points), hist.get("pressure"))}
+               if probes else {}))) or {}
 
     def add(self, s, V0, dt, cmax, cmean, alive):
         """Record step s.step (V0: the velocity before it, for the forces' rho dV/dt)."""
@@ -241,14 +248,16 @@ def last_step(case, s, dt, max_steps):
 
 
 def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,
-          max_wall_time, replace=False):
-    """The initial (or restored) state, the run directory's logs (replace: an earlier run's
-    files removed first, io.prepare), the time loop and the summary."""
+          max_wall_time, remove=None):
+    """The initial (or restored) state, the run directory's logs (remove: rank 0's list of an
+    earlier run's files that io.prepare removes first, io.claim), the time loop and the
+    summary."""
     s, hist = starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say)
-    on_root(comm, io.prepare, out_dir, case, replace)
+    rec = Records(comm, case, mesh, hist)       # (its checks, before anything is written)
+    on_root(comm, io.prepare, out_dir, case, remove or ())
+    rec.open_logs(out_dir)
     say(f"pfem2mpi: {case['name']}: {mesh.n_cells} cells, {mesh.n_nodes} nodes, "
         f"{comm.allreduce(len(s.parts))} particles, {comm.size} rank(s), dt = {solver.dt}")
-    rec = Records(comm, case, mesh, out_dir, hist)
     dt = solver.dt
     nsteps = last_step(case, s, dt, max_steps)
     ck = case["checkpoint"]

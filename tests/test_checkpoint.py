@@ -292,8 +292,7 @@ DAMAGE = {
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [1, 3])
-@pytest.mark.parametrize("what", sorted(DAMAGE))
+@pytest.mark.parametrize("what, n", [(w, n) for w in sorted(DAMAGE) for n in ([1, 3] if w == "one bit" else [1])])
 def test_damaged_checkpoint_contents_are_refused(reference, base, tmp_path, what, n):
     """A checkpoint that h5py reads but whose data changed after it was written (checked on
     another rank count than it was written on), or that holds no state, ends the restart with

@@ -180,9 +180,15 @@ def prepare(tmp_path, what):
     return case, extra, message
 
 
+# checked on rank 0 before any parallel work (the case file, the command line, the mesh file's
+# kind): one rank shows the message; the rest run on 1 and 2 ranks
+ONE_RANK = {"non-finite end", "huge density", "zero reference", "velocity and pressure",
+            "name that is a path", "one-dash typo", ".geo script", "script of another kind"}
+
+
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [1, 2])
-@pytest.mark.parametrize("what", sorted(BAD))
+@pytest.mark.parametrize("what, n", [(w, n) for w in sorted(BAD)
+                                     for n in ([1] if w in ONE_RANK else [1, 2])])
 def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
     case, extra, message = prepare(tmp_path, what)
     t0 = time.perf_counter()
@@ -240,6 +246,35 @@ def test_a_new_run_keeps_an_earlier_one_in_its_folder(tmp_path, n):
     r = mpirun(n, base + ["--steps", "2", "--restart", "latest"], timeout=3 * BOUND)
     assert r.returncode == 0, r.stderr[-2000:]
     assert sorted(os.listdir(out / "checkpoints")) == ["ckpt_00000002.h5", "ckpt_00000003.h5"]
+    # a restart there from an older checkpoint runs that stretch again: the newer checkpoint
+    # (which would outrank the new ones) goes, like the rows after step 2
+    r = mpirun(n, base + ["--steps", "0", "--restart", str(out / "checkpoints" / "ckpt_00000002.h5"),
+                          "--set", "checkpoint.at_end=false"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sorted(os.listdir(out / "checkpoints")) == ["ckpt_00000002.h5"]
+    assert len((out / "steps.csv").read_text().splitlines()) == 1 + 2
+    before = _files(out)
+    # --overwrite with a mistake found only once the mesh is read: the earlier run stays
+    r = mpirun(n, base + ["--steps", "1", "--overwrite", "--set", "forces.pressure_points=[[5.0, 5.0]]"],
+               timeout=3 * BOUND)
+    assert r.returncode == 2 and "lies outside the mesh" in r.stderr, r.stderr[-2000:]
+    assert _files(out) == before
+
+
+def test_a_case_file_kept_in_the_run_folder(tmp_path):
+    """A folder holding only a case file is no earlier run; the run does not write its resolved
+    case over the case file itself."""
+    (tmp_path / "case.toml").write_text(CAVITY)
+    r = mpirun(1, [str(tmp_path / "case.toml"), "--out", str(tmp_path), "--steps", "1", "--quiet"],
+               timeout=3 * BOUND)
+    assert r.returncode == 2 and "is the output folder's case.toml" in r.stderr, r.stderr[-2000:]
+    assert (tmp_path / "case.toml").read_text() == CAVITY
+    (tmp_path / "my.toml").write_text(CAVITY)
+    (tmp_path / "case.toml").write_text("# notes\n")
+    r = mpirun(1, [str(tmp_path / "my.toml"), "--out", str(tmp_path), "--steps", "1", "--quiet"],
+               timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 1
 
 
 @pytest.mark.parametrize("n", [1, 2])
@@ -362,7 +397,7 @@ def test_failed_write_on_one_rank_ends_the_job_with_one_line(tmp_path, rank):
                env={"PFEM2MPI_TEST_HOOK": f"disk_full:3:{rank}"}, timeout=3 * BOUND)
     assert time.perf_counter() - t0 < BOUND
     assert r.returncode == 2, r.stderr[-2000:]
-    assert f"pfem2mpi: error: rank {rank}: a write failed: No space left on device: " in r.stderr
+    assert f"pfem2mpi: error: rank {rank}: No space left on device: " in r.stderr
     assert r.stderr.count("error:") == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert sorted(os.listdir(out / "checkpoints")) == ["ckpt_00000002.h5"]
     r = mpirun(2, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "1",
