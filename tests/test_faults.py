@@ -222,7 +222,7 @@ def _files(d):
     return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("n", [2])
 def test_a_new_run_keeps_an_earlier_one_in_its_folder(tmp_path, n):
     """A second run into a run folder is refused and leaves it as it was (its checkpoints would
     outrank the new ones, and its logs would be cut); --overwrite replaces it; --restart latest

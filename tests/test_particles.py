@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from pfem2mpi import particles as P
-from pfem2mpi.mesh import OPEN, WALL
+from pfem2mpi.mesh import EDGE_KIND, OPEN, WALL
 
 from conftest import local_meshes
 
@@ -21,7 +21,7 @@ def brute_force_cell(m, x):
 def test_walk_finds_the_containing_cell(cavity):
     m = cavity
     rng = np.random.default_rng(1)
-    kind = np.where(m.edge_bnd >= 0, WALL, -1)
+    kind = (np.where(m.edge_bnd >= 0, WALL, -1)).astype(EDGE_KIND)
     for x in rng.uniform(0.001, 0.999, size=(300, 2)):
         start = int(rng.integers(m.n_own_cells))
         r, c, l0, l1, l2 = P.walk(start, x[0], x[1], m.bary, m.nbr, kind)
@@ -33,8 +33,8 @@ def test_walk_finds_the_containing_cell(cavity):
 
 def test_walk_reports_walls_and_open_boundaries(cavity):
     m = cavity
-    wall = np.where(m.edge_bnd >= 0, WALL, -1)
-    opn = np.where(m.edge_bnd >= 0, OPEN, -1)
+    wall = (np.where(m.edge_bnd >= 0, WALL, -1)).astype(EDGE_KIND)
+    opn = (np.where(m.edge_bnd >= 0, OPEN, -1)).astype(EDGE_KIND)
     assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, wall)[0] == P.HIT_WALL
     assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, opn)[0] == P.HIT_OPEN
 
@@ -51,9 +51,10 @@ def test_subelement_is_the_vertex_region(cavity):
 
 
 def transport(m, V, A, dt, steps, courant=0.25):
+    # (the facet kinds in the production dtype: another would compile the kernels anew, 2 min)
     parts = P.initial_particles(m, 2, V)
     x0 = parts.x.copy()
-    kind = np.where(m.edge_bnd >= 0, OPEN, -1)
+    kind = (np.where(m.edge_bnd >= 0, OPEN, -1)).astype(EDGE_KIND)
     for _ in range(steps):
         P.substeps(parts.x, parts.cell, V, dt, courant, 50, m.points, m.cells, m.bary, m.h,
                    parts.nsub, parts.ntot)
@@ -127,7 +128,7 @@ def test_walk_around_a_reentrant_corner():
     bedges = np.array([[0, 1], [1, 3], [3, 2], [2, 0]])
     gm = GlobalMesh(pts, cells, bedges, np.zeros(4, dtype=np.int64), ["wall"])
     m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
-    kind = np.where(m.edge_bnd >= 0, WALL, -1)
+    kind = (np.where(m.edge_bnd >= 0, WALL, -1)).astype(EDGE_KIND)
     a = int(np.flatnonzero(m.cell_gid == 0)[0])
     r, c, l0, l1, l2 = P.walk(a, 1.1, -0.06, m.bary, m.nbr, kind)
     assert r == P.FOUND
@@ -174,7 +175,7 @@ def cube_mesh(n, open_x1=False):
     assert np.array_equal(inv[a], inv[b])
     nbr[a], nbr[b] = b // 4, a // 4
     nbr = nbr.reshape(-1, 4)
-    kind = np.where(nbr == -1, WALL, -1)
+    kind = (np.where(nbr == -1, WALL, -1)).astype(EDGE_KIND)
     if open_x1:
         centre = points[cells[:, simplex.FACES[3]]].mean(axis=2)   # (nc, 4, 3) face centroids
         kind[(nbr == -1) & (centre[..., 0] > 1 - 1e-12)] = OPEN
@@ -459,7 +460,8 @@ def test_generic_advect_agrees_with_the_triangle_kernel(cavity):
     xc = m.points - 0.5
     V = np.stack([-xc[:, 1], xc[:, 0]], 1) + [0.3, 0.1]
     A = np.stack([np.sin(3 * m.points[:, 0]), m.points[:, 1]], 1)
-    kind = np.where(m.edge_bnd >= 0, np.where(m.points[m.cells][:, :, 0].mean(1)[:, None] > 0.5, OPEN, WALL), -1)
+    kind = np.where(m.edge_bnd >= 0, np.where(m.points[m.cells][:, :, 0].mean(1)[:, None] > 0.5, OPEN,
+                                              WALL), -1).astype(EDGE_KIND)
     res = []
     for kernel in (P._advect_tri, lambda *a: P._advect(*a, P.DIM[2])):
         parts = P.initial_particles(m, 2, V)
@@ -685,6 +687,29 @@ def test_substeps_with_the_departure_kick(cavity):
                v=v, kick=G, coef=0.3)
     assert np.array_equal(v, want) and np.array_equal(n0, n1) and np.array_equal(d0, d1)
     assert n0.max() > 1
+
+
+def test_substeps_for_triangles_equal_the_generic_kernel(cavity):
+    """_substeps_tri (what substeps runs in 2D) gives the generic _substeps's counts and kicked
+    velocities bit for bit, at sub-step counts from 1 to max_sub."""
+    m = cavity
+    parts = P.initial_particles(m, 3, np.zeros((len(m.points), 2)))
+    rng = np.random.default_rng(11)
+    V, G = 3.0 * rng.normal(size=(2, len(m.points), 2))
+    v0 = rng.normal(size=parts.x.shape)
+    out = []
+    for kernel in ("tri", "generic"):
+        v, n, t = v0.copy(), np.zeros(len(parts), np.int16), np.zeros(len(parts), np.int16)
+        if kernel == "tri":
+            P._substeps_tri(parts.x, parts.cell, V, 0.07, 0.25, 9, m.cells, m.bary, m.h, n, t, v,
+                            G, 0.3)
+        else:
+            P._substeps(parts.x, parts.cell, V, 0.07, 0.25, 9, m.points, m.cells, m.bary, m.h, n,
+                        t, v, G, 0.3, P.DIM[2])
+        out.append((v, n, t))
+    (va, na, ta), (vb, nb, tb) = out
+    assert np.array_equal(va, vb) and np.array_equal(na, nb) and np.array_equal(ta, tb)
+    assert na.min() == 1 and na.max() == 9 and not np.array_equal(va, v0)
 
 
 def test_sort_is_by_cell_then_id():
