@@ -4,6 +4,7 @@ back the final fields (fields.h5, written by all ranks in xdmf.py).
 Only rank 0 writes.  Files are written to a temporary name and renamed, and the force CSVs are
 flushed every step, so an interrupted run leaves complete files behind.
 """
+import contextlib
 import csv
 import glob
 import json
@@ -91,16 +92,23 @@ def prepare(out_dir, case, remove=()):
     write_atomic(os.path.join(out_dir, "case.toml"), to_toml(case))
 
 
-def write_atomic(path, text):
-    tmp = path + ".tmp"
+@contextlib.contextmanager
+def replacing(path, suffix=".tmp"):
+    """Yields a temporary name that becomes `path` when the block ends; if the block fails
+    (a full disk) the temporary file is removed and `path` keeps what it held."""
+    tmp = path + suffix
     try:
-        with open(tmp, "w") as f:
-            f.write(text)
-    except OSError:
+        yield tmp
+    except BaseException:
         if os.path.exists(tmp):
-            os.remove(tmp)        # (a full disk: no empty .tmp left behind)
+            os.remove(tmp)
         raise
     os.replace(tmp, path)
+
+
+def write_atomic(path, text):
+    with replacing(path) as tmp, open(tmp, "w") as f:
+        f.write(text)
 
 
 class CsvLog:
@@ -111,14 +119,12 @@ class CsvLog:
     def __init__(self, path, header, ints, rows=None):
         self.path, self.header, self.ints = path, header, ints
         self.rows = []
-        tmp = path + ".tmp"
-        with open(tmp, "w", newline="") as f:
+        with replacing(path) as tmp, open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(header)
             for r in rows if rows is not None else []:
                 w.writerow(self._fmt(r))
                 self.rows.append(self._typed(r))
-        os.replace(tmp, path)
         self.f = open(path, "a", newline="")
         self.w = csv.writer(self.f)
 
@@ -187,9 +193,11 @@ def plot_forces(out_dir, logs):
         a.grid(alpha=0.3)
     fig.tight_layout()
     path = os.path.join(out_dir, "forces.png")
-    fig.savefig(path + ".tmp.png", dpi=110)
-    os.replace(path + ".tmp.png", path)
-    plt.close(fig)
+    try:
+        with replacing(path, ".tmp.png") as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def read_fields(run_dir, step=None):

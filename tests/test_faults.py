@@ -427,3 +427,16 @@ def test_error_line_is_one_write_after_stdout(monkeypatch):
     monkeypatch.setattr(sys, "stderr", Stream("err"))
     error_line("pfem2mpi: error: x = 1: expected 2")
     assert events == [("out", "flush"), ("err", "pfem2mpi: error: x = 1: expected 2\n"), ("err", "flush")]
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_tmp(tmp_path):
+    """io.replacing (case.toml, summary.json, the CSV logs, forces.png): a write that fails
+    midway leaves the file as it was and no temporary file beside it."""
+    from pfem2mpi import io
+    p = tmp_path / "summary.json"
+    p.write_text("old")
+    with pytest.raises(TypeError):
+        io.write_atomic(str(p), 5)                 # fails inside the write
+    assert p.read_text() == "old" and os.listdir(tmp_path) == ["summary.json"]
+    io.write_atomic(str(p), "new")
+    assert p.read_text() == "new" and os.listdir(tmp_path) == ["summary.json"]
