@@ -24,10 +24,10 @@ REQUIRED = object()
 # section -> key -> (type, default).  `dict` values are free-form tables checked elsewhere.
 SCHEMA = {
     "mesh": {
-        "file": (str, None),        # a gmsh .msh (2.2 or 4.1) or .geo file, relative to the case
+        "file": (str, None),        # a gmsh .msh (2.2 or 4.1; a .geo with --allow-geo)
         "generator": (str, None),   # or a built-in generator (pfem2mpi.geometry)
         "params": (dict, {}),       # its parameters
-        "size_factor": (float, 1.0),  # gmsh Mesh.MeshSizeFactor for .geo files
+        "size_factor": (float, 1.0),  # gmsh Mesh.MeshSizeFactor for .geo files (--allow-geo)
         "max_cells": (int, 5_000_000),  # refuse to generate a mesh estimated above this
     },
     "fluid": {
@@ -198,11 +198,11 @@ def check_name(name, source):
 
 def check_reference(ref, source):
     """[reference]: each published value a finite non-zero number or an interval [low, high]."""
-    finite = finite_number
     for k, v in ref.items():
-        if finite(v) and v != 0:
+        if finite_number(v) and v != 0:
             continue
-        if isinstance(v, list) and len(v) == 2 and all(finite(x) for x in v) and v[0] <= v[1]:
+        if (isinstance(v, list) and len(v) == 2 and all(finite_number(x) for x in v)
+                and v[0] <= v[1]):
             continue
         raise CaseError(f"{source}: reference.{k} = {v!r}: expected a non-zero number or an "
                         "interval [low, high] of numbers")

@@ -90,10 +90,9 @@ def checksum(comm, data, lo):
             bits = rows.astype(np.int64).view(np.uint64)
         k = np.arange((lo + r0) * width, (lo + r0 + len(rows)) * width, dtype=np.uint64)
         total += np.sum(bits.ravel() * (k * np.uint64(2) + np.uint64(1)), dtype=np.uint64)
-    out = total
     from mpi4py import MPI
-    comm.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
-    return int(out[0])
+    comm.Allreduce(MPI.IN_PLACE, total, op=MPI.SUM)
+    return int(total[0])
 
 
 def read_block(ds, lo, hi):

@@ -39,23 +39,11 @@ RUN_FILES = ("case.toml", "steps.csv", "pressure.csv", "summary.json", "fields.h
 
 
 def earlier_run(out_dir):
-    """The files of a run already in out_dir (names relative to it); empty if it holds none
-    but a case.toml (which may be a case file kept there)."""
+    """The files of a run already in out_dir (names relative to it)."""
     found = [f for f in RUN_FILES if os.path.exists(os.path.join(out_dir, f))]
     for pattern in ("forces_*.csv", os.path.join("checkpoints", "ckpt_*.h5*")):
         found += sorted(os.path.relpath(p, out_dir) for p in glob.glob(os.path.join(out_dir, pattern)))
-    return [] if found in ([], ["case.toml"]) else found
-
-
-def later_checkpoints(out_dir, step):
-    """The complete checkpoints of out_dir after `step` (names relative to it; a .tmp of a
-    killed write is not one, and the next checkpoint write removes it)."""
-    out = []
-    for p in sorted(glob.glob(os.path.join(out_dir, "checkpoints", "ckpt_*.h5"))):
-        digits = os.path.basename(p)[len("ckpt_"):].split(".")[0]
-        if digits.isdigit() and int(digits) > step:
-            out.append(os.path.relpath(p, out_dir))
-    return out
+    return found
 
 
 def claim(out_dir, overwrite, case_file=None, continue_step=None):
@@ -73,22 +61,23 @@ def claim(out_dir, overwrite, case_file=None, continue_step=None):
         raise RunError(f"the case file {case_file!r} is the output folder's case.toml, which a run "
                        "replaces with the resolved case: give another --out")
     if continue_step is not None:
-        return later_checkpoints(out_dir, continue_step)
+        from .checkpoint import complete
+        return [p for step, p in complete(out_dir) if step > continue_step]
     found = earlier_run(out_dir)
     if found and not overwrite:
         shown = ", ".join(found[:4]) + (f" and {len(found) - 4} more" if len(found) > 4 else "")
         raise RunError(f"the output folder {out_dir!r} holds an earlier run ({shown}): continue it "
                        "with --restart latest, give another --out, or add --overwrite to replace it")
-    return found
+    return [os.path.join(out_dir, f) for f in found]
 
 
 def prepare(out_dir, case, remove=()):
-    """Check the run directory, remove the files `remove` (claim's) and write the resolved case
-    into it (rank 0)."""
+    """Check the run directory, remove the files `remove` (claim's paths) and write the resolved
+    case into it (rank 0)."""
     check_writable(out_dir)
-    for f in remove:
-        if os.path.exists(os.path.join(out_dir, f)):
-            os.remove(os.path.join(out_dir, f))
+    for path in remove:
+        if os.path.exists(path):
+            os.remove(path)
     write_atomic(os.path.join(out_dir, "case.toml"), to_toml(case))
 
 

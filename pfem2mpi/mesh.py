@@ -98,8 +98,8 @@ def check_mesh_file(path, allow_geo=False):
     """Refuse what gmsh would run as a script: gmsh.open runs a .geo file's commands (SystemCall
     runs shell commands), parses a file of any other unknown kind as .geo, and merges a
     'FILE.opt' beside the file, which is .geo text too.  So only a file named .msh whose first
-    line is $MeshFormat is read as data (and through a link in a private folder, with no .opt
-    beside it: open_mesh_data); a .geo only with allow_geo (the command line's --allow-geo: the
+    line is $MeshFormat is read as data (read_gmsh opens it through a link in a private folder,
+    with no .opt beside it); a .geo only with allow_geo (the command line's --allow-geo: the
     person running decides, not the case file)."""
     if not os.path.isfile(path):
         raise RunError(f"mesh file {path!r} does not exist")
@@ -127,11 +127,14 @@ def read_gmsh(path, size_factor=1.0, max_cells=None, allow_geo=False):
     check_mesh_file(path, allow_geo)
     if not path.endswith(".msh"):
         return _read_gmsh(path, path, size_factor, max_cells)
+    private = None
     try:
         private = tempfile.TemporaryDirectory(prefix="pfem2mpi-mesh-")
         link = os.path.join(private.name, "mesh.msh")     # (gmsh would merge PATH.opt, not this)
         os.symlink(os.path.abspath(path), link)
     except OSError:                  # no symbolic links here: refuse a FILE.opt instead
+        if private is not None:
+            private.cleanup()
         if os.path.exists(path + ".opt"):
             raise RunError(f"mesh file {path!r} has a {os.path.basename(path)}.opt beside it, "
                            "which gmsh would run as a script: remove or rename it") from None

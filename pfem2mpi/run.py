@@ -115,7 +115,8 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
     try:
         summary = march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart,
                         ck_path if restart is not None else None,
-                        ck_attrs if restart is not None else None, max_wall_time, remove)
+                        ck_attrs if restart is not None else None, max_wall_time, remove,
+                        continuing)
     except RunError:            # raised on every rank together: the clean-up is collective too
         solver.ops.destroy()
         raise
@@ -248,10 +249,10 @@ def last_step(case, s, dt, max_steps):
 
 
 def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_path, ck_attrs,
-          max_wall_time, remove=None):
+          max_wall_time, remove=None, continuing=False):
     """The initial (or restored) state, the run directory's logs (remove: rank 0's list of an
-    earlier run's files that io.prepare removes first, io.claim), the time loop and the
-    summary."""
+    earlier run's files that io.prepare removes first, io.claim; continuing: the restart's
+    checkpoint is one of out_dir's), the time loop and the summary."""
     s, hist = starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say)
     rec = Records(comm, case, mesh, hist)       # (its checks, before anything is written)
     on_root(comm, io.prepare, out_dir, case, remove or ())
@@ -271,8 +272,7 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
     stopper = Stopper(comm, wall0, max_wall_time)
     # a restart does not write again the checkpoint it started from (but one into another
     # run directory gets its own copy at the end)
-    here = restart is not None and checkpoint.belongs_to(ck_path, out_dir)
-    stopped, ck_last, ck_seconds = None, (s.step if here else -1), 0.0
+    stopped, ck_last, ck_seconds = None, (s.step if continuing else -1), 0.0
     first_step = s.step
     substeps0 = solver.counters.substeps     # a restart restores the run's total on rank 0
     # a copy of the state before each step, to checkpoint the last good one after a blow-up

@@ -262,8 +262,8 @@ def test_a_new_run_keeps_an_earlier_one_in_its_folder(tmp_path, n):
 
 
 def test_a_case_file_kept_in_the_run_folder(tmp_path):
-    """A folder holding only a case file is no earlier run; the run does not write its resolved
-    case over the case file itself."""
+    """The run does not write its resolved case over the case file itself, nor over another
+    case.toml it finds (an earlier run's, or the user's)."""
     (tmp_path / "case.toml").write_text(CAVITY)
     r = mpirun(1, [str(tmp_path / "case.toml"), "--out", str(tmp_path), "--steps", "1", "--quiet"],
                timeout=3 * BOUND)
@@ -273,8 +273,8 @@ def test_a_case_file_kept_in_the_run_folder(tmp_path):
     (tmp_path / "case.toml").write_text("# notes\n")
     r = mpirun(1, [str(tmp_path / "my.toml"), "--out", str(tmp_path), "--steps", "1", "--quiet"],
                timeout=3 * BOUND)
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 1
+    assert r.returncode == 2 and "holds an earlier run (case.toml)" in r.stderr, r.stderr[-2000:]
+    assert (tmp_path / "case.toml").read_text() == "# notes\n"
 
 
 @pytest.mark.parametrize("n", [1, 2])
