@@ -21,7 +21,7 @@ def brute_force_cell(m, x):
 def test_walk_finds_the_containing_cell(cavity):
     m = cavity
     rng = np.random.default_rng(1)
-    kind = (np.where(m.edge_bnd >= 0, WALL, -1)).astype(EDGE_KIND)
+    kind = np.where(m.edge_bnd >= 0, WALL, -1).astype(EDGE_KIND)
     for x in rng.uniform(0.001, 0.999, size=(300, 2)):
         start = int(rng.integers(m.n_own_cells))
         r, c, l0, l1, l2 = P.walk(start, x[0], x[1], m.bary, m.nbr, kind)
@@ -33,8 +33,8 @@ def test_walk_finds_the_containing_cell(cavity):
 
 def test_walk_reports_walls_and_open_boundaries(cavity):
     m = cavity
-    wall = (np.where(m.edge_bnd >= 0, WALL, -1)).astype(EDGE_KIND)
-    opn = (np.where(m.edge_bnd >= 0, OPEN, -1)).astype(EDGE_KIND)
+    wall = np.where(m.edge_bnd >= 0, WALL, -1).astype(EDGE_KIND)
+    opn = np.where(m.edge_bnd >= 0, OPEN, -1).astype(EDGE_KIND)
     assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, wall)[0] == P.HIT_WALL
     assert P.walk(0, 1.5, 0.5, m.bary, m.nbr, opn)[0] == P.HIT_OPEN
 
@@ -54,7 +54,7 @@ def transport(m, V, A, dt, steps, courant=0.25):
     # (the facet kinds in the production dtype: another would compile the kernels anew, 2 min)
     parts = P.initial_particles(m, 2, V)
     x0 = parts.x.copy()
-    kind = (np.where(m.edge_bnd >= 0, OPEN, -1)).astype(EDGE_KIND)
+    kind = np.where(m.edge_bnd >= 0, OPEN, -1).astype(EDGE_KIND)
     for _ in range(steps):
         P.substeps(parts.x, parts.cell, V, dt, courant, 50, m.points, m.cells, m.bary, m.h,
                    parts.nsub, parts.ntot)
@@ -128,7 +128,7 @@ def test_walk_around_a_reentrant_corner():
     bedges = np.array([[0, 1], [1, 3], [3, 2], [2, 0]])
     gm = GlobalMesh(pts, cells, bedges, np.zeros(4, dtype=np.int64), ["wall"])
     m = geometry(Mesh(comm=MPI.COMM_SELF, **split(gm, 1)[0]))
-    kind = (np.where(m.edge_bnd >= 0, WALL, -1)).astype(EDGE_KIND)
+    kind = np.where(m.edge_bnd >= 0, WALL, -1).astype(EDGE_KIND)
     a = int(np.flatnonzero(m.cell_gid == 0)[0])
     r, c, l0, l1, l2 = P.walk(a, 1.1, -0.06, m.bary, m.nbr, kind)
     assert r == P.FOUND
@@ -175,7 +175,7 @@ def cube_mesh(n, open_x1=False):
     assert np.array_equal(inv[a], inv[b])
     nbr[a], nbr[b] = b // 4, a // 4
     nbr = nbr.reshape(-1, 4)
-    kind = (np.where(nbr == -1, WALL, -1)).astype(EDGE_KIND)
+    kind = np.where(nbr == -1, WALL, -1).astype(EDGE_KIND)
     if open_x1:
         centre = points[cells[:, simplex.FACES[3]]].mean(axis=2)   # (nc, 4, 3) face centroids
         kind[(nbr == -1) & (centre[..., 0] > 1 - 1e-12)] = OPEN
