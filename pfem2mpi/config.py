@@ -208,13 +208,69 @@ def check_reference(ref, source):
                         "interval [low, high] of numbers")
 
 
+# (section, key) -> the values a choice key takes
+CHOICES = {
+    ("particles", "projection"): ("linear", "mean"),
+    ("solver", "boundary_acceleration"): ("extrapolated", "time_derivative"),
+    ("solver", "viscous_time"): ("centred", "first_order"),
+    ("solver", "viscous"): ("with_pressure", "path", "mesh"),
+    ("solver", "pressure_gradient"): ("trapezoidal", "path", "blend"),
+}
+# (section, key) -> (low, high, low_open, high_open, what the message says); None: unbounded
+RANGES = {
+    ("fluid", "density"): (0, None, True, False, "must be positive"),
+    ("fluid", "viscosity"): (0, None, True, False, "must be positive"),
+    ("time", "dt"): (0, None, True, False, "must be positive"),
+    ("time", "max_cfl"): (0, None, True, False, "must be positive"),
+    ("time", "end"): (0, None, True, False, "must be positive"),
+    ("time", "max_steps"): (0, None, False, False, "must be >= 0 (0: no limit)"),
+    ("particles", "max_substeps"): (1, MAX_SUBSTEPS, False, False,
+                                    f"must be between 1 and {MAX_SUBSTEPS} (the particles "
+                                    "count their sub-steps in 16 bits)"),
+    ("particles", "pic_fraction"): (0, 1, False, False, "must be in [0, 1]"),
+    ("particles", "substep_courant"): (0, 1, True, False, "must be in (0, 1]"),
+    ("solver", "streamline_extrapolation"): (0, 1, False, False, "must be in [0, 1]"),
+    ("solver", "pressure_offcentring"): (0, 0.5, False, False, "must be in [0, 1/2]"),
+    ("solver", "theta_viscous"): (0, 1, True, False, "must be in (0, 1]"),
+    ("solver", "theta_pressure"): (0, 1, True, False, "must be in (0, 1]"),
+    ("output", "every"): (0, None, False, False, "must be >= 0 (0: off)"),
+    ("output", "progress_every"): (1, None, False, False, "must be >= 1"),
+    ("checkpoint", "every"): (0, None, False, False, "must be >= 0 (0: off)"),
+    ("checkpoint", "keep"): (1, None, False, False, "must be >= 1"),
+    ("mesh", "size_factor"): (0, None, True, False, "must be positive"),
+    ("mesh", "max_cells"): (0, None, True, False, "must be positive"),
+    ("forces", "reference_velocity"): (0, None, True, False, "must be positive"),
+    ("forces", "reference_length"): (0, None, True, False, "must be positive"),
+    ("forces", "reference_area"): (0, None, True, False, "must be positive"),
+}
+
+
 def validate(raw, source="<case>"):
     """Fill defaults and check every key; returns a new dict. Raises CaseError."""
-    case = {}
+    case = _filled(raw, source)
+    case["name"] = raw.get("name", os.path.splitext(os.path.basename(source))[0])
+    if "name" in raw:
+        check_name(raw["name"], source)
+    check_reference(case["reference"], source)
+    _check_values(case, source)
+    _check_particle_counts(case["particles"], source)
+    _check_solver(case["solver"], source)
+    if (case["mesh"]["file"] is None) == (case["mesh"]["generator"] is None):
+        raise CaseError(f"{source}: [mesh] needs exactly one of 'file' or 'generator'")
+    _check_initial(case["initial"], source)
+    case["boundary"] = _boundaries(raw.get("boundary", {}), source)
+    _check_dimension(raw, case, source)
+    _check_forces(case, source)
+    return case
+
+
+def _filled(raw, source):
+    """The schema's sections with every key typed, defaults filled in; unknown keys refused."""
     unknown = set(raw) - set(SCHEMA) - {"boundary", "name"}
     if unknown:
         raise CaseError(f"{source}: unknown section(s) {sorted(unknown)}; "
                         f"valid: {sorted(list(SCHEMA) + ['boundary', 'name'])}")
+    case = {}
     for sec, keys in SCHEMA.items():
         given = raw.get(sec, {})
         if not isinstance(given, dict):
@@ -235,22 +291,26 @@ def validate(raw, source="<case>"):
             else:
                 out[k] = copy.deepcopy(default)
         case[sec] = out
-    case["name"] = raw.get("name", os.path.splitext(os.path.basename(source))[0])
-    if "name" in raw:
-        check_name(raw["name"], source)
-    check_reference(case["reference"], source)
+    return case
 
-    for k in ("density", "viscosity"):
-        if not case["fluid"][k] > 0:
-            raise CaseError(f"{source}: fluid.{k} = {case['fluid'][k]}: must be positive")
-    t = case["time"]
-    if not t["dt"] > 0:
-        raise CaseError(f"{source}: time.dt = {t['dt']}: must be positive")
-    if not t["max_cfl"] > 0:
-        raise CaseError(f"{source}: time.max_cfl = {t['max_cfl']}: must be positive")
-    if not t["end"] > 0:
-        raise CaseError(f"{source}: time.end = {t['end']}: must be positive")
-    p = case["particles"]
+
+def _check_values(case, source):
+    """The choice keys (CHOICES) and the numeric ranges (RANGES)."""
+    for (sec, k), values in CHOICES.items():
+        v = case[sec][k]
+        if v not in values:
+            names = [repr(x) for x in values]
+            expected = ", ".join(names[:-1]) + " or " + names[-1]
+            raise CaseError(f"{source}: {sec}.{k} = {v!r}: expected {expected}")
+    for (sec, k), (lo, hi, lo_open, hi_open, what) in RANGES.items():
+        v = case[sec][k]
+        ok = ((lo is None or (v > lo if lo_open else v >= lo))
+              and (hi is None or (v < hi if hi_open else v <= hi)))
+        if not ok:
+            raise CaseError(f"{source}: {sec}.{k} = {v}: {what}")
+
+
+def _check_particle_counts(p, source):
     if not 1 <= p["min_per_subelement"] <= p["max_per_subelement"] <= 3:
         raise CaseError(f"{source}: particles per sub-element must satisfy 1 <= min <= max <= 3, got "
                         f"min_per_subelement = {p['min_per_subelement']}, "
@@ -258,70 +318,33 @@ def validate(raw, source="<case>"):
     if not p["min_per_subelement"] <= p["initial_per_subelement"] <= p["max_per_subelement"]:
         raise CaseError(f"{source}: particles.initial_per_subelement = {p['initial_per_subelement']}"
                         f" must lie between min and max per sub-element")
-    if not 1 <= p["max_substeps"] <= MAX_SUBSTEPS:
-        raise CaseError(f"{source}: particles.max_substeps = {p['max_substeps']}: must be between "
-                        f"1 and {MAX_SUBSTEPS} (the particles count their sub-steps in 16 bits)")
-    if not 0 <= p["pic_fraction"] <= 1:
-        raise CaseError(f"{source}: particles.pic_fraction = {p['pic_fraction']}: must be in [0, 1]")
-    for k in ("output.every", "checkpoint.every"):
-        sec, key = k.split(".")
-        if case[sec][key] < 0:
-            raise CaseError(f"{source}: {k} = {case[sec][key]}: must be >= 0 (0: off)")
-    if case["checkpoint"]["keep"] < 1:
-        raise CaseError(f"{source}: checkpoint.keep = {case['checkpoint']['keep']}: must be >= 1")
-    if case["output"]["progress_every"] < 1:
-        raise CaseError(f"{source}: output.progress_every must be >= 1")
-    if p["projection"] not in ("linear", "mean"):
-        raise CaseError(f"{source}: particles.projection = {p['projection']!r}: expected 'linear' or 'mean'")
-    if not 0 < p["substep_courant"] <= 1:
-        raise CaseError(f"{source}: particles.substep_courant = {p['substep_courant']}: must be in (0, 1]")
-    if not 0 <= case["solver"]["streamline_extrapolation"] <= 1:
-        raise CaseError(f"{source}: solver.streamline_extrapolation must be in [0, 1]")
-    if case["solver"]["boundary_acceleration"] not in ("extrapolated", "time_derivative"):
-        raise CaseError(f"{source}: solver.boundary_acceleration = "
-                        f"{case['solver']['boundary_acceleration']!r}: expected 'extrapolated' or "
-                        "'time_derivative'")
-    if case["solver"]["viscous_time"] not in ("centred", "first_order"):
-        raise CaseError(f"{source}: solver.viscous_time = {case['solver']['viscous_time']!r}: "
-                        "expected 'centred' or 'first_order'")
-    if case["solver"]["viscous"] not in ("with_pressure", "path", "mesh"):
-        raise CaseError(f"{source}: solver.viscous = {case['solver']['viscous']!r}: "
-                        "expected 'with_pressure', 'path' or 'mesh'")
-    if case["solver"]["pressure_gradient"] not in ("trapezoidal", "path", "blend"):
-        raise CaseError(f"{source}: solver.pressure_gradient = {case['solver']['pressure_gradient']!r}: "
-                        "expected 'trapezoidal', 'path' or 'blend'")
-    bcfl = case["solver"]["blend_cfl"]
-    if (len(bcfl) != 2 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in bcfl)
+
+
+def _check_solver(s, source):
+    bcfl = s["blend_cfl"]
+    if (len(bcfl) != 2 or not all(finite_number(c) for c in bcfl)
             or not 0 <= bcfl[0] < bcfl[1]):
         raise CaseError(f"{source}: solver.blend_cfl = {bcfl!r}: expected two CFL numbers "
                         "0 <= low < high")
-    if not 0 <= case["solver"]["pressure_offcentring"] <= 0.5:
-        raise CaseError(f"{source}: solver.pressure_offcentring = "
-                        f"{case['solver']['pressure_offcentring']}: must be in [0, 1/2]")
-    for k in ("theta_viscous", "theta_pressure"):
-        if not 0 < case["solver"][k] <= 1:
-            raise CaseError(f"{source}: solver.{k} = {case['solver'][k]}: must be in (0, 1]")
-    if t["max_steps"] < 0:
-        raise CaseError(f"{source}: time.max_steps = {t['max_steps']}: must be >= 0 (0: no limit)")
-    m = case["mesh"]
-    if not m["size_factor"] > 0:
-        raise CaseError(f"{source}: mesh.size_factor = {m['size_factor']}: must be positive")
-    if not m["max_cells"] > 0:
-        raise CaseError(f"{source}: mesh.max_cells = {m['max_cells']}: must be positive")
-    if (m["file"] is None) == (m["generator"] is None):
-        raise CaseError(f"{source}: [mesh] needs exactly one of 'file' or 'generator'")
-    iv = case["initial"]["velocity"]
-    if len(iv) not in (2, 3):
-        raise CaseError(f"{source}: initial.velocity = {iv!r}: expected [vx, vy] (2D) or "
-                        "[vx, vy, vz] (3D)")
-    for i, e in enumerate(iv):
-        check_expression(e, f"{source}: initial.velocity[{i}]")
-    check_expression(case["initial"]["pressure"], f"{source}: initial.pressure")
 
-    bcs = raw.get("boundary", {})
+
+def _check_velocity(vel, where):
+    if not isinstance(vel, list) or len(vel) not in (2, 3):
+        raise CaseError(f"{where} = {vel!r}: expected [vx, vy] (2D) or [vx, vy, vz] (3D)")
+    for i, e in enumerate(vel):
+        check_expression(e, f"{where}[{i}]")
+
+
+def _check_initial(initial, source):
+    _check_velocity(initial["velocity"], f"{source}: initial.velocity")
+    check_expression(initial["pressure"], f"{source}: initial.pressure")
+
+
+def _boundaries(bcs, source):
+    """[boundary.<name>]: each a velocity (wall, inflow) or a pressure (open) boundary."""
     if not isinstance(bcs, dict) or not bcs:
         raise CaseError(f"{source}: no [boundary.<name>] sections: every mesh boundary needs a condition")
-    case["boundary"] = {}
+    out = {}
     for name, bc in bcs.items():
         where = f"{source}: boundary.{name}"
         if not isinstance(bc, dict):
@@ -331,44 +354,43 @@ def validate(raw, source="<case>"):
             raise CaseError(f"{where}: unknown key(s) {sorted(bad)}; valid: {sorted(BOUNDARY_KEYS)}")
         if not bc:
             raise CaseError(f"{where}: give 'velocity' (wall or inflow) or 'pressure' (open boundary)")
-        out = {}
+        one = {}
         if "velocity" in bc:
-            vel = bc["velocity"]
-            if not isinstance(vel, list) or len(vel) not in (2, 3):
-                raise CaseError(f"{where}.velocity = {vel!r}: expected [vx, vy] (2D) or "
-                                "[vx, vy, vz] (3D)")
-            for i, e in enumerate(vel):
-                check_expression(e, f"{where}.velocity[{i}]")
-            out["velocity"] = list(vel)
+            _check_velocity(bc["velocity"], f"{where}.velocity")
+            one["velocity"] = list(bc["velocity"])
         if "velocity" in bc and "pressure" in bc:
             raise CaseError(f"{where}: gives both 'velocity' and 'pressure': a boundary is either "
                             "a velocity (wall, inflow) or a pressure (open) boundary")
         if "pressure" in bc:
             check_expression(bc["pressure"], f"{where}.pressure")
-            out["pressure"] = bc["pressure"]
-        case["boundary"][name] = out
+            one["pressure"] = bc["pressure"]
+        out[name] = one
+    return out
+
+
+def _check_dimension(raw, case, source):
+    """Every velocity of a case has d components; an initial velocity not given is zero in
+    the boundaries' dimension."""
     given = [(f"boundary.{n}.velocity", len(bc["velocity"])) for n, bc in case["boundary"].items()
              if "velocity" in bc]
     if "velocity" in (raw.get("initial") or {}):
-        given.insert(0, ("initial.velocity", len(iv)))
+        given.insert(0, ("initial.velocity", len(case["initial"]["velocity"])))
     elif given:
         case["initial"]["velocity"] = ["0"] * given[0][1]
     for key, n in given[1:]:
         if n != given[0][1]:
             raise CaseError(f"{source}: {key} has {n} components but {given[0][0]} has "
                             f"{given[0][1]}: every velocity of a case has d components")
+
+
+def _check_forces(case, source):
     for b in case["forces"]["boundaries"]:
         if b not in case["boundary"]:
             raise CaseError(f"{source}: forces.boundaries names {b!r}, which has no [boundary.{b}]")
     for k, pt in enumerate(case["forces"]["pressure_points"]):
-        if (not isinstance(pt, list) or len(pt) not in (2, 3)
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pt)):
+        if not isinstance(pt, list) or len(pt) not in (2, 3) or not all(finite_number(v) for v in pt):
             raise CaseError(f"{source}: forces.pressure_points[{k}] = {pt!r}: expected [x, y] or "
                             "[x, y, z] (numbers)")
-    for k in ("reference_velocity", "reference_length", "reference_area"):
-        if not case["forces"][k] > 0:
-            raise CaseError(f"{source}: forces.{k} must be positive")
-    return case
 
 
 def load_case(path, overrides=()):

@@ -82,7 +82,7 @@ def test_override_and_defaults(tmp_path):
     (["boundary.lid.velocity=[1, 0, 0]"], "boundary.walls.velocity has 2 components but boundary.lid.velocity has 3"),
     (["initial.velocity=[0, 0, 0]"], "boundary.lid.velocity has 2 components but initial.velocity has 3"),
     (["forces.pressure_points=[[0.1, 'a']]"], "forces.pressure_points[0] = [0.1, 'a']: expected [x, y] or [x, y, z] (numbers)"),
-    (["forces.reference_area=0"], "forces.reference_area must be positive"),
+    (["forces.reference_area=0"], "forces.reference_area = 0.0: must be positive"),
     # non-finite numbers (TOML's inf, and 1e400, which reads as inf): refused before any run
     (["time.end=inf"], "time.end = inf: expected a finite number"),
     (["time.dt=inf"], "time.dt = inf: expected a finite number"),
@@ -90,6 +90,11 @@ def test_override_and_defaults(tmp_path):
     (["fluid.viscosity=-inf"], "fluid.viscosity = -inf: expected a finite number"),
     (["time.max_steps=-1"], "time.max_steps = -1: must be >= 0"),
     (["mesh.size_factor=0"], "mesh.size_factor = 0.0: must be positive"),
+    (["solver.streamline_extrapolation=1.5"], "solver.streamline_extrapolation = 1.5: must be in [0, 1]"),
+    (["output.progress_every=0"], "output.progress_every = 0: must be >= 1"),
+    (["solver.blend_cfl=[2, inf]"], "solver.blend_cfl = [2, inf]: expected two CFL numbers"),
+    (["forces.pressure_points=[[0.1, nan]]"], "forces.pressure_points[0] = [0.1, nan]: expected"),
+    (["particles.projection='cubic'"], "particles.projection = 'cubic': expected 'linear' or 'mean'"),
     (["name=5"], "name = 5: expected a short name"),
     (["name='../../escaped'"], "name = '../../escaped': expected a short name"),
     (['name="a\\nb"'], "name = 'a\\nb': expected a short name"),   # a newline
