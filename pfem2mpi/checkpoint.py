@@ -39,6 +39,9 @@ MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.p
               "time.end", "time.max_steps", "time.dt", "time.max_cfl",
               "forces.average_from", "forces.smooth_time"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
+# and the value of each boundary (its velocity or pressure expressions), so that a run stopped
+# by a value that turned non-finite goes on from its last good step with the expression
+# mended; the boundaries' names and kinds (velocity or pressure) may not change
 # keys added with a new default behaviour: a checkpoint written before them ran with this one
 ABSENT_MEANS = {"solver.viscous": "path", "solver.boundary_acceleration": "time_derivative",
                 "solver.viscous_time": "first_order"}
@@ -186,6 +189,8 @@ def case_differences(old, new):
     for k in sorted(set(a) | set(b)):
         if k in MAY_CHANGE or k.split(".")[0] in MAY_CHANGE_SECTIONS:
             continue
+        if k.startswith("boundary.") and k in a and k in b:
+            continue        # a boundary's value (not its name or kind: the key itself)
         if json.dumps(a.get(k), sort_keys=True) != json.dumps(b.get(k), sort_keys=True):
             diffs.append(f"{k}: {a.get(k, '(absent)')!r} in the checkpoint, {b.get(k, '(absent)')!r} now")
     return diffs

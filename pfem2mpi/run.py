@@ -223,10 +223,12 @@ class Records:
             lg.close()
 
 
-def blown_up(s, problem, good, save, out_dir):
-    """The RunError of a step that failed the health check; saves the last good state first
-    (good: its snapshot, or None when the run keeps no checkpoints)."""
-    bad_step, bad_t = s.step, s.t
+def blown_up(s, problem, good, save, out_dir, at=None):
+    """The RunError of a failed step; saves the last good state first (good: its snapshot, or
+    None when the run keeps no checkpoints).  at: (step, t) of a step that raised before its
+    end (a boundary value not finite, a solver that diverged: collective RunErrors); None: the
+    step s ended and failed the health check."""
+    bad_step, bad_t = at if at is not None else (s.step, s.t)
     note = ""
     if good is not None:
         s.restore(good)
@@ -234,7 +236,7 @@ def blown_up(s, problem, good, save, out_dir):
         note = (f"; the last good step {s.step} (t = {s.t:.6g}) is saved in "
                 f"{checkpoint.directory(out_dir)}")
     hint = (" (the run blew up: try a smaller time.dt)"
-            if ("finite" in problem or "CFL" in problem) else "")
+            if at is None and ("finite" in problem or "CFL" in problem) else "")
     return RunError(f"stopped at step {bad_step}, t = {bad_t:.6g}: {problem}{hint}{note}")
 
 
@@ -299,7 +301,10 @@ def march(comm, case, out_dir, mesh, solver, wall0, say, max_steps, restart, ck_
         while s.step < nsteps:
             t_step = time.perf_counter()
             good = s.snapshot(good) if keep_good else None
-            V0 = solver.step(s)
+            try:
+                V0 = solver.step(s)
+            except RunError as e:       # raised on every rank together (parallel.RunError)
+                raise blown_up(s, str(e), good, save, out_dir, (s.step + 1, s.t + dt)) from None
             if provoked("nan"):
                 s.V.a[0] = np.nan
             problem, cmax, cmean, alive = solver.health(s, case["time"]["max_cfl"])

@@ -369,3 +369,20 @@ def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     new["solver"]["viscous"], new["solver"]["boundary_acceleration"] = "path", "time_derivative"
     new["solver"]["viscous_time"] = "first_order"
     assert case_differences(old, new) == []
+
+
+def test_a_restart_may_change_boundary_values_not_boundary_kinds():
+    """The lid's velocity expression may change at a restart (a value mended after it turned
+    non-finite); a boundary turned from velocity to pressure, or a new boundary, may not."""
+    from pfem2mpi.checkpoint import case_differences
+    from pfem2mpi.config import load_case
+    old = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"))
+    new = json.loads(json.dumps(old))
+    new["boundary"]["lid"]["velocity"] = ["1 - exp(-t)", 0.0]
+    assert case_differences(old, new) == []
+    del new["boundary"]["lid"]["velocity"]
+    new["boundary"]["lid"]["pressure"] = 0.0
+    assert case_differences(old, new) == [
+        "boundary.lid.pressure: '(absent)' in the checkpoint, 0.0 now",
+        f"boundary.lid.velocity: {old['boundary']['lid']['velocity']!r} in the checkpoint, "
+        "'(absent)' now"]

@@ -340,6 +340,33 @@ def test_huge_dt_blows_up_cleanly_with_last_good_checkpoint(tmp_path, n):
 
 @pytest.mark.mpi
 @pytest.mark.parametrize("n", [1, 2])
+def test_boundary_value_not_finite_mid_run_saves_the_last_good_step(tmp_path, n):
+    """A time-dependent boundary value that turns non-finite at step 3 (t = 0.06) stops the run
+    inside the step, on every rank, with the step, the key and the point; the state before
+    the step (step 2) is checkpointed, and the run goes on from it with the value mended."""
+    (tmp_path / "case.toml").write_text(
+        edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['1 + 0 * sqrt(0.05 - t)', 0]"))
+    out = tmp_path / "run"
+    r = mpirun(n, [str(tmp_path / "case.toml"), "--out", str(out), "--steps", "5", "--quiet"],
+               timeout=3 * BOUND)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert ("stopped at step 3, t = 0.06: " in r.stderr
+            and "boundary.lid.velocity[0] = '1 + 0 * sqrt(0.05 - t)' is not finite at (x, y) = ("
+            in r.stderr), r.stderr[-2000:]
+    assert "the last good step 2 (t = 0.04) is saved in" in r.stderr
+    assert "try a smaller time.dt" not in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.count("error:") == 1
+    assert os.listdir(out / "checkpoints") == ["ckpt_00000002.h5"]
+    r = mpirun(n, [str(tmp_path / "case.toml"), "--out", str(out), "--steps", "1", "--quiet",
+                   "--restart", "latest", "--set", "boundary.lid.velocity=[1.0, 0.0]"],
+               timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["steps"] == 3 and abs(s["time"] - 0.06) < 1e-12
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("n", [1, 2])
 def test_without_last_good_copy_a_failed_step_leaves_no_checkpoint(tmp_path, n):
     """checkpoint.last_good = false: no copy of the state is kept, so the NaN at step 3 (on the
     last rank) stops the run with its message and the CSVs of steps 1-2, but no checkpoint."""
