@@ -152,10 +152,12 @@ def _read_gmsh(path, shown, size_factor, max_cells):
     if own:
         gmsh.initialize(readConfigFiles=False)
     try:
-        # errors only, but printed: a fatal gmsh error exits the process, and with the
-        # terminal off it would do so without a word
+        # fatal errors only, but printed: a fatal gmsh error exits the process, and with the
+        # terminal off it would do so without a word; plain errors come back as exceptions,
+        # which the message below names with the user's file (gmsh's own line named the
+        # private link)
         gmsh.option.setNumber("General.Terminal", 1)
-        gmsh.option.setNumber("General.Verbosity", 1)
+        gmsh.option.setNumber("General.Verbosity", 0)
         gmsh.clear()
         try:
             gmsh.open(path)

@@ -83,6 +83,8 @@ BAD = {
     "mesh without physical names": (SQUARE, msh((0.5, 0.5), names=False), [], "physical"),
     "inverted element": (SQUARE, msh((1.5, 0.5)), [], "inverted (folded) triangle"),
     "degenerate element": (SQUARE, msh((0.5, 0.0)), [], "degenerate (zero-area) triangle"),
+    "truncated mesh file": (SQUARE, "$MeshFormat\n4.1 0 8\n$EndMeshFormat\n$Nodes\n1 3 1 3\n2 1 0 3\n1\n",
+                            [], "square.msh' cannot be read by gmsh: Could not read nodes"),
     "expression does not parse": (edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['1 +* x', 0]"),
                                   None, [], "boundary.lid.velocity[0] = '1 +* x': does not parse"),
     "expression with unknown name": (
@@ -197,6 +199,7 @@ def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert message in r.stderr, r.stderr[-2000:]
     assert r.stderr.count("error:") == 1, r.stderr[-2000:]      # one message, from rank 0
+    assert "Error   :" not in r.stderr, r.stderr[-2000:]         # nor gmsh's own line
     assert elapsed < BOUND
     assert not os.path.exists(tmp_path / "out" / "forces.png")
     assert not os.path.exists(os.path.join(os.path.dirname(os.path.dirname(__file__)), "ESCAPED"))
