@@ -5,6 +5,8 @@ not depend on the rank count that wrote it:
 
   /nodes/velocity (N, d), /nodes/pressure (N,)          V^n, p^n
   /nodes/velocity_prev, /nodes/acceleration_prev (N, d) V^{n-1}, a^{n-1} (streamline extrapolation)
+  /nodes/pressure_gradient_prev (N, d)                 M_L^-1 G p^{n-1} (halves_extrapolation;
+                                                        absent in files written before it)
   /particles/x, v (Np, d), pid, cell (Np,)              sorted by (mesh cell, id)
   /history/forces_<boundary> (steps, 6), /history/steps (steps, 5)
                                                         the rows of the CSV files so far
@@ -32,7 +34,9 @@ from .parallel import block, block_rank, check_all, exchange, fetch, on_root, re
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
 # the nodal datasets and the fields of write's node records they hold
 NODE_DATA = {"nodes/velocity": "V", "nodes/pressure": "p", "nodes/velocity_prev": "Vp",
-             "nodes/acceleration_prev": "Ap"}
+             "nodes/acceleration_prev": "Ap", "nodes/pressure_gradient_prev": "Gp"}
+# datasets a checkpoint written before them lacks (read as absent: attribute has_<key> false)
+OPTIONAL_NODE_DATA = {"nodes/pressure_gradient_prev"}
 NAME = re.compile(r"ckpt_(\d+)\.h5$")
 # what a restart may change; every other key of the case must equal the checkpoint's
 MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.pressure",
@@ -44,7 +48,7 @@ MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
 # mended; the boundaries' names and kinds (velocity or pressure) may not change
 # keys added with a new default behaviour: a checkpoint written before them ran with this one
 ABSENT_MEANS = {"solver.viscous": "path", "solver.boundary_acceleration": "time_derivative",
-                "solver.viscous_time": "first_order"}
+                "solver.viscous_time": "first_order", "solver.halves_extrapolation": 0.0}
 
 
 class CheckpointError(CaseError):
@@ -107,7 +111,9 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     has_prev = s.V_prev is not None
     Vp = s.V_prev[:n] if has_prev else np.zeros((n, mesh.dim))
     Ap = s.A_prev[:n] if has_prev else np.zeros((n, mesh.dim))
-    nodes = records(mid=mesh.node_mid[:n], V=s.V.own, p=s.p.own[:, 0], Vp=Vp, Ap=Ap)
+    has_pi_prev = s.Pi_prev is not None
+    Gp = s.Pi_prev[:n] if has_pi_prev else np.zeros((n, mesh.dim))
+    nodes = records(mid=mesh.node_mid[:n], V=s.V.own, p=s.p.own[:, 0], Vp=Vp, Ap=Ap, Gp=Gp)
     nodes = exchange(comm, block_rank(nodes["mid"], N, comm.size), nodes)
     lo, hi = block(N, comm.size, comm.rank)
     nodes = nodes[np.argsort(nodes["mid"])]
@@ -124,6 +130,7 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     try:
         w.attrs(format=FORMAT, version=VERSION, step=s.step, time=s.t, dt=solver.dt,
                 seeded=s.seeded, outflow=s.outflow, deleted=s.deleted, has_prev=has_prev,
+                has_pi_prev=has_pi_prev,
                 fingerprint=mesh.fingerprint, n_nodes=N, n_cells=Nc, ranks=comm.size,
                 case_json=json.dumps(case, sort_keys=True), case_toml=to_toml(case),
                 written=time.strftime("%Y-%m-%d %H:%M:%S"))
@@ -227,7 +234,7 @@ def check_case(path, attrs, case):
         raise CheckpointError(f"checkpoint {path!r} was written for another case: " + "; ".join(diffs)
                               + " (only time.end, time.max_steps, time.dt, time.max_cfl, [output], "
                               "[checkpoint], forces.average_from/smooth_time, [initial], "
-                              "mesh.max_cells and [reference] may change)")
+                              "mesh.max_cells, [reference] and the boundaries' values may change)")
 
 
 def check_mesh(path, attrs, mesh):
@@ -252,6 +259,8 @@ def read(comm, path, mesh, solver, attrs):
     try:
         with h5py.File(path, "r") as f:
             for name in NODE_DATA:
+                if name in OPTIONAL_NODE_DATA and name not in f:
+                    continue
                 blocks[name] = h5.read_block(f[name], lo, hi)
             Np = f["particles/pid"].shape[0]
             plo, phi = block(Np, comm.size, comm.rank)
@@ -263,8 +272,10 @@ def read(comm, path, mesh, solver, attrs):
         err = f"checkpoint {path!r} cannot be read on rank {comm.rank}: it is truncated or damaged ({e})"
     check_all(comm, err is None, err)
     check_contents(comm, path, blocks, sums, lo, plo, Nc)
+    has_pi_prev = bool(attrs.get("has_pi_prev", False)) and "nodes/pressure_gradient_prev" in blocks
     blockvals = np.concatenate([blocks["nodes/velocity"], blocks["nodes/pressure"][:, None],
-                                blocks["nodes/velocity_prev"], blocks["nodes/acceleration_prev"]],
+                                blocks["nodes/velocity_prev"], blocks["nodes/acceleration_prev"]]
+                               + ([blocks["nodes/pressure_gradient_prev"]] if has_pi_prev else []),
                                axis=1)
     prt = records(**{k: blocks[f"particles/{k}"] for k in ("cell", "pid", "x", "v")})
     del blocks
@@ -285,6 +296,11 @@ def read(comm, path, mesh, solver, attrs):
         prev.own[:] = vals[:, 2 * d + 1:3 * d + 1]
         prev.update()
         A_prev = prev.a.copy()
+    Pi_prev = None
+    if has_pi_prev:
+        prev.own[:] = vals[:, 3 * d + 1:4 * d + 1]
+        prev.update()
+        Pi_prev = prev.a.copy()
 
     # particles: to the directory rank of their cell's block, then to the cell's owner
     nco = mesh.n_own_cells
@@ -306,7 +322,7 @@ def read(comm, path, mesh, solver, attrs):
     check_all(comm, total == Np, f"checkpoint {path!r}: {Np} particles stored but {total} placed")
 
     s = State(V, p, parts, t=float(attrs["time"]), step=int(attrs["step"]), V_prev=V_prev,
-              A_prev=A_prev, seeded=int(attrs["seeded"]), outflow=int(attrs["outflow"]),
+              A_prev=A_prev, Pi_prev=Pi_prev, seeded=int(attrs["seeded"]), outflow=int(attrs["outflow"]),
               deleted=int(attrs["deleted"]))
     return s, hist
 
@@ -318,9 +334,11 @@ def check_contents(comm, path, blocks, sums, lo, plo, n_cells):
     shapes = {k: (a.dtype.kind, a.shape[1:]) for k, a in blocks.items()}
     d = shapes["nodes/velocity"][1]
     want = {"nodes/velocity": ("f", d), "nodes/pressure": ("f", ()), "nodes/velocity_prev": ("f", d),
-            "nodes/acceleration_prev": ("f", d), "particles/x": ("f", d), "particles/v": ("f", d),
+            "nodes/acceleration_prev": ("f", d), "nodes/pressure_gradient_prev": ("f", d),
+            "particles/x": ("f", d), "particles/v": ("f", d),
             "particles/pid": ("i", ()), "particles/cell": ("i", ())}
-    kinds_ok = all(shapes[k] == want[k] for k in want) and d in ((2,), (3,))
+    kinds_ok = (all(shapes.get(k) == want[k] for k in want if k not in OPTIONAL_NODE_DATA or k in shapes)
+                and d in ((2,), (3,)))
     lengths_ok = (len({len(blocks[k]) for k in blocks if k.startswith("nodes/")}) == 1
                   and len({len(blocks[k]) for k in blocks if k.startswith("particles/")}) == 1)
     check_all(comm, kinds_ok and lengths_ok, f"checkpoint {path!r} is damaged: its datasets do not "

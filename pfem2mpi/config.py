@@ -59,6 +59,8 @@ SCHEMA = {
                                                # departure, half at the arrival); see solver.py
         "blend_cfl": (list, [2.0, 4.0]),             # "blend": path rule up to the first local
                                                     # CFL, trapezoidal from the second
+        "halves_extrapolation": (float, 0.0),   # the trapezoidal halves' field at t^n + b dt:
+                                                # split^n + b (split^n - split^{n-1}); 0: at t^n
         "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e
                                                     # (arrival); e > 0 damps the kl = pi mode
         "viscous": (str, "with_pressure"),  # K V^n: "with_pressure" (split like grad p^n: along
@@ -230,6 +232,7 @@ RANGES = {
     ("particles", "pic_fraction"): (0, 1, False, False, "must be in [0, 1]"),
     ("particles", "substep_courant"): (0, 1, True, False, "must be in (0, 1]"),
     ("solver", "streamline_extrapolation"): (0, 1, False, False, "must be in [0, 1]"),
+    ("solver", "halves_extrapolation"): (0, 1, False, False, "must be in [0, 1]"),
     ("solver", "pressure_offcentring"): (0, 0.5, False, False, "must be in [0, 1/2]"),
     ("solver", "theta_viscous"): (0, 1, True, False, "must be in (0, 1]"),
     ("solver", "theta_pressure"): (0, 1, True, False, "must be in (0, 1]"),

@@ -134,7 +134,7 @@ def starting_state(comm, solver, mesh, restart, ck_path, ck_attrs, say):
         s, hist = checkpoint.read(comm, ck_path, mesh, solver, ck_attrs)
         if float(ck_attrs["dt"]) != solver.dt:
             # V^{n-1}, a^{n-1} belong to the old step: the first new step goes without them
-            s.V_prev = s.A_prev = None
+            s.V_prev = s.A_prev = s.Pi_prev = None
             say(f"pfem2mpi: time.dt changes from {float(ck_attrs['dt']):g} to {solver.dt:g} at "
                 f"the restart")
         checkpoint.restore_counters(comm, ck_path, solver)

@@ -229,6 +229,7 @@ class State:
     step: int = 0
     V_prev: np.ndarray = None   # V^{n-1} and a^{n-1} (local nodes): streamline extrapolation
     A_prev: np.ndarray = None
+    Pi_prev: np.ndarray = None  # M_L^-1 G p^{n-1} (local nodes): halves_extrapolation
     seeded: int = 0        # particle balance: seeded - outflow - deleted = alive (global sums)
     outflow: int = 0
     deleted: int = 0
@@ -252,6 +253,7 @@ class State:
             return b[:len(a)]
         return dict(V=copy("V", self.V.a), p=copy("p", self.p.a),
                     V_prev=copy("V_prev", self.V_prev), A_prev=copy("A_prev", self.A_prev),
+                    Pi_prev=copy("Pi_prev", self.Pi_prev),
                     # the particle fields a checkpoint writes (60 of 73 bytes a particle in 3D)
                     parts={k: copy(k, getattr(self.parts, k)) for k in P.CHECKPOINT_FIELDS},
                     scalars=(self.t, self.step, self.seeded, self.outflow, self.deleted), buf=buf)
@@ -261,6 +263,7 @@ class State:
         self.p.a[:] = snap["p"]
         self.V_prev = None if snap["V_prev"] is None else snap["V_prev"].copy()
         self.A_prev = None if snap["A_prev"] is None else snap["A_prev"].copy()
+        self.Pi_prev = None if snap["Pi_prev"] is None else snap["Pi_prev"].copy()
         self.parts = P.Particles(len(snap["parts"]["pid"]), **snap["parts"])
         self.t, self.step, self.seeded, self.outflow, self.deleted = snap["scalars"]
 
@@ -315,6 +318,7 @@ class Solver:
         self.theta = case["solver"]["theta_pressure"]
         self.pc = case["particles"]
         self.extrapolation = case["solver"]["streamline_extrapolation"]
+        self.halves_extrapolation = case["solver"]["halves_extrapolation"]
         self.pressure_gradient = case["solver"]["pressure_gradient"]
         eps = case["solver"]["pressure_offcentring"]
         self.w_departure, self.w_arrival = 0.5 - eps, 0.5 + eps
@@ -454,6 +458,7 @@ class Solver:
                 w = 1.0 if self.pressure_gradient == "path" else 0.0
             wv = {"path": 1.0, "mesh": 0.0}.get(self.viscous_rule, w)  # K V^n: with p^n's weight
             self.interior_accelerations(w, wv, e if extrapolate else 0.0)
+            self.halves = self.halves_field(s, extrapolate)
             # velocity-boundary nodes: the material acceleration (boundary_accel.py)
             vn = bc.vel_nodes
             self.A.a[vn[self.vn_own]] = self.boundary_accel(self.a_interior.a, VD0, VD1, dt)[self.vn_own]
@@ -464,6 +469,20 @@ class Solver:
             As = As + self.A_shift.a
         s.V_prev, s.A_prev = s.V.a.copy(), self.A.a.copy()
         return Vs, As
+
+    def halves_field(self, s, extrapolate):
+        """The field the trapezoidal halves give the particles: split^n (M_L^-1 (G p^n + K V),
+        K V at its viscous_time level), with halves_extrapolation b its pressure part at
+        t^n + b dt: split^n + b (Pi^n - Pi^{n-1}), Pi = M_L^-1 G p (b = 1/2: at t^{n+1/2}, the
+        level of the path share and of the streamlines).  Keeps Pi^n in s.Pi_prev."""
+        b = self.halves_extrapolation
+        if not b or self.pressure_gradient not in ("trapezoidal", "blend"):
+            return self.split.a
+        out = self.split.a
+        if extrapolate and s.Pi_prev is not None:
+            out = out + b * (self.Pi.a - s.Pi_prev)
+        s.Pi_prev = self.Pi.a.copy()
+        return out
 
     def interior_accelerations(self, w, wv, e_used):
         """From K V^n (self.KV) and G p^n (self.Pi, divided by M_L here): A's interior rows (the
@@ -508,7 +527,7 @@ class Solver:
             # A carries it), given to the particles in the sub-step count's pass
             with self.timer("I_acceleration"):
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
-                kick = share * self.grad_free * self.split.a
+                kick = share * self.grad_free * self.halves
                 coef = self.w_departure * dt / self.rho
         with self.timer("II_streamlines"):
             P.substeps(parts.x, parts.cell, Vs, dt, self.pc["substep_courant"],
@@ -559,7 +578,7 @@ class Solver:
             trapezoid = self.pressure_gradient in ("trapezoidal", "blend")
             if trapezoid:
                 share = (1.0 - self.node_alpha)[:, None] if self.blend else 1.0
-                split = share * self.split.a
+                split = share * self.halves
             # nodes no particle reached: a virtual particle traced back along the streamline,
             # integrating all of the acceleration along its path (also the share the real
             # particles get as trapezoidal halves; Kovasznay flow, h = 0.025, max CFL 5.2 /

@@ -349,6 +349,36 @@ def test_exact_continuation_trapezoidal(base):
         assert np.array_equal(fa[k], fb[k]), k
 
 
+@pytest.mark.mpi
+def test_exact_continuation_halves_extrapolated(base):
+    """With solver.halves_extrapolation the state includes M_L^-1 G p^{n-1}: the checkpoint
+    stores it and the restart continues bit for bit (1 rank), as the run without it would not
+    (a restart that dropped it: the forces of the first step after differ)."""
+    opt = ["--set", "solver.halves_extrapolation=0.5", "--set", "checkpoint.every=3"]
+    ref, cont = base / "halves_ref", base / "halves_cont"
+    run(1, ref, "--steps", "6", *opt)
+    with h5py.File(ckpt(ref, 3), "r") as f:
+        assert bool(f.attrs["has_pi_prev"])
+        g = f["nodes/pressure_gradient_prev"][...]
+        assert g.shape[1] == 2 and np.abs(g).max() > 0.1
+    run(1, cont, "--restart", ckpt(ref, 3), "--steps", "3", *opt)
+    assert_close(forces(ref), forces(cont), 0.0, exact=True)
+    fa, fb = read_fields(ref), read_fields(cont)
+    for k in ("velocity", "pressure"):
+        assert np.array_equal(fa[k], fb[k]), k
+    # the same checkpoint without the stored field (as a file written before it): not bitwise
+    old = base / "halves_old.h5"
+    shutil.copy(ckpt(ref, 3), old)
+    with h5py.File(old, "r+") as f:
+        del f["nodes/pressure_gradient_prev"]
+        f.attrs["has_pi_prev"] = False
+        del f["checksums"].attrs["nodes/pressure_gradient_prev"]
+    lost = base / "halves_lost"
+    run(1, lost, "--restart", str(old), "--steps", "3", *opt)
+    a, b = forces(ref), forces(lost)
+    assert np.abs(a["cl"][3] - b["cl"][3]) > 1e-9 * np.abs(a["cl"]).max()
+
+
 def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     """A case written before mesh.max_cells and initial.pressure existed still matches the same
     case now (the absent keys count as their defaults); one written before solver.viscous and

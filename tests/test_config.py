@@ -92,6 +92,7 @@ def test_override_and_defaults(tmp_path):
     (["mesh.size_factor=0"], "mesh.size_factor = 0.0: must be positive"),
     (["solver.streamline_extrapolation=1.5"], "solver.streamline_extrapolation = 1.5: must be in [0, 1]"),
     (["output.progress_every=0"], "output.progress_every = 0: must be >= 1"),
+    (["solver.halves_extrapolation=-0.5"], "solver.halves_extrapolation = -0.5: must be in [0, 1]"),
     (["solver.blend_cfl=[2, inf]"], "solver.blend_cfl = [2, inf]: expected two CFL numbers"),
     (["forces.pressure_points=[[0.1, nan]]"], "forces.pressure_points[0] = [0.1, nan]: expected"),
     (["particles.projection='cubic'"], "particles.projection = 'cubic': expected 'linear' or 'mean'"),
