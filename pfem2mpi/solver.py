@@ -55,6 +55,10 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   as accurate as "path" on DFG 2D-2 at dt 0.005 (c_L max 1.043 / 1.060) and as stable as
   "trapezoidal" on the Re 1000 mesh (100 time units at max CFL 13-14); see the README.  At
   dt 0.01 on DFG 2D-2 (max CFL 6.7) it gives c_L max +0.3% but St -3.1% (path: +13%, +0.6%).
+  The halves take grad p^n (solver.halves_extrapolation = 0) while the path share is at
+  t^n + e dt; b > 0 moves the halves' pressure part to t^n + b dt (Solver.halves_field): on the
+  52k-triangle DFG 2D-2 mesh at max CFL 9.2, b = 1/2 with e = 0.55 gives St +0.1%, c_L max
+  -1.5% where b = 0 gives -3.4%, -9.8% (README, Validation).
 The viscous force K V^n (solver.viscous) is explicit along the path and implicit in IV, the
 same structure as grad p^n: a mode exp(ikx) of V^n returns as
 g = [S + b (1 - F)] / (1 + b), S = exp(-ik D) the advection, b = dt nu k^2, F as above; for
