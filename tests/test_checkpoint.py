@@ -313,8 +313,8 @@ def test_checksums_are_partition_independent(reference, base, tmp_path):
     with h5py.File(ckpt(reference[1], N)) as a, h5py.File(ckpt(reference[2], N)) as b:
         sa, sb = dict(a["checksums"].attrs), dict(b["checksums"].attrs)
         assert sorted(sa) == sorted(sb) == sorted(
-            ["nodes/acceleration_prev", "nodes/pressure", "nodes/velocity", "nodes/velocity_prev",
-             "particles/cell", "particles/pid", "particles/v", "particles/x"])
+            ["nodes/acceleration_prev", "nodes/pressure", "nodes/pressure_gradient_prev",
+             "nodes/velocity", "nodes/velocity_prev", "particles/cell", "particles/pid", "particles/v", "particles/x"])
         same = [k for k in sa if np.array_equal(a[k][...], b[k][...])]
         assert "particles/pid" in same and "particles/cell" in same
         for k in same:

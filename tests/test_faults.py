@@ -183,9 +183,14 @@ def prepare(tmp_path, what):
 
 
 # checked on rank 0 before any parallel work (the case file, the command line, the mesh file's
-# kind): one rank shows the message; the rest run on 1 and 2 ranks
+# kind): one rank shows the message, and two of them ("malformed TOML", "unknown key") also
+# run on 2 ranks for the way such an error ends the other ranks; the rest run on 1 and 2 ranks
 ONE_RANK = {"non-finite end", "huge density", "zero reference", "velocity and pressure",
-            "name that is a path", "one-dash typo", ".geo script", "script of another kind"}
+            "name that is a path", "one-dash typo", ".geo script", "script of another kind",
+            "missing case file", "case file is a directory", "unreadable case file",
+            "unknown section", "wrong type", "zero density", "negative viscosity", "zero dt",
+            "particles min > max", "zero particles", "expression does not parse",
+            "expression with unknown name", "mistyped option"}
 
 
 @pytest.mark.mpi

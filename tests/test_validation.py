@@ -31,12 +31,15 @@ def centreline_deviation(out_dir, re):
     return np.abs(pu[:, 0] - u[:, 1]).max(), np.abs(pv[:, 1] - v[:, 1]).max()
 
 
-# measured (2 ranks): Re 100: 0.0053 / 0.0092; Re 1000: 0.0041 / 0.0170 (max |u|, |v| deviation)
+# measured (2 ranks): Re 100: 0.0053 / 0.0092; Re 1000: 0.0041 / 0.0171 at the case's dt 0.01
+# (max CFL 3.4), 0.0043 / 0.0174 at dt 0.02 (max CFL 6.7, 2026-12-21), which the test runs:
+# half the steps of the suite's slowest test, to the same steady state (max |u|, |v| deviation)
 @pytest.mark.slow
-@pytest.mark.parametrize("re, u_tol, v_tol", [(100, 0.008, 0.012), (1000, 0.008, 0.022)])
-def test_cavity_against_ghia(tmp_path, re, u_tol, v_tol):
-    r = mpirun(2, [os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", str(tmp_path), "--quiet"],
-               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")}, timeout=1200)
+@pytest.mark.parametrize("re, u_tol, v_tol, extra", [(100, 0.008, 0.012, []),
+                                                     (1000, 0.008, 0.022, ["--set", "time.dt=0.02"])])
+def test_cavity_against_ghia(tmp_path, re, u_tol, v_tol, extra):
+    r = mpirun(2, [os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", str(tmp_path), "--quiet"]
+               + extra, env={"PFEM2MPI_CACHE": str(tmp_path / "cache")}, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     du, dv = centreline_deviation(tmp_path, re)
     s = json.loads((tmp_path / "summary.json").read_text())
