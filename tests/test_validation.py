@@ -32,11 +32,13 @@ def centreline_deviation(out_dir, re):
 
 
 # measured (2 ranks): Re 100: 0.0053 / 0.0092; Re 1000: 0.0041 / 0.0171 at the case's dt 0.01
-# (max CFL 3.4), 0.0043 / 0.0174 at dt 0.02 (max CFL 6.7, 2026-12-21), which the test runs:
-# half the steps of the suite's slowest test, to the same steady state (max |u|, |v| deviation)
+# (max CFL 3.4), 0.0043 / 0.0174 at dt 0.02 (max CFL 6.7), 0.0045 / 0.0189 at dt 0.04 (max CFL
+# 13.4; 2026-12-21), which the test runs: a quarter of the steps of what was the suite's slowest
+# test (231 s on a slow hour), to t = 40 as the case (t = 30 is not yet steady: 0.0047 / 0.0145
+# at dt 0.02) (max |u|, |v| deviation from Ghia)
 @pytest.mark.slow
 @pytest.mark.parametrize("re, u_tol, v_tol, extra", [(100, 0.008, 0.012, []),
-                                                     (1000, 0.008, 0.022, ["--set", "time.dt=0.02"])])
+                                                     (1000, 0.008, 0.022, ["--set", "time.dt=0.04"])])
 def test_cavity_against_ghia(tmp_path, re, u_tol, v_tol, extra):
     r = mpirun(2, [os.path.join(ROOT, "cases", f"cavity_re{re}.toml"), "--out", str(tmp_path), "--quiet"]
                + extra, env={"PFEM2MPI_CACHE": str(tmp_path / "cache")}, timeout=1200)
