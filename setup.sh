@@ -35,6 +35,7 @@ fi
 if [ "$(id -u)" -eq 0 ]; then
   export OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1
 fi
-# numba's cache next to the package; compile once, before any MPI run
+# numba's cache next to the package; compile once, before any MPI run: the 2D and the 3D
+# kernels (a first 3D run would otherwise compile them on rank 0 at its start, 20-30 s)
 export OMPI_MCA_rmaps_base_oversubscribe=${OMPI_MCA_rmaps_base_oversubscribe:-1}
-.venv/bin/python -c "from pfem2mpi import _warmup; _warmup.run()"
+.venv/bin/python -c "from pfem2mpi import _warmup; _warmup.run(2); _warmup.run(3)"

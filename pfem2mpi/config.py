@@ -52,15 +52,15 @@ SCHEMA = {
     "solver": {
         "theta_viscous": (float, 1.0),    # implicit viscous increment [M + theta dt K] (paper: 1/2, see solver.py)
         "theta_pressure": (float, 1.0),   # pressure increment [theta dt L + S] (paper: 1/2, see solver.py)
-        "streamline_extrapolation": (float, 0.5),  # particles follow V^n + e (V^n - V^{n-1}); 0: paper
+        "streamline_extrapolation": (float, 0.55),  # particles follow V^n + e (V^n - V^{n-1}); 0: paper
         "pressure_gradient": (str, "blend"),   # where grad p^n acts: "blend" (per node, "path" at
                                                # small local CFL, "trapezoidal" at large), "path"
                                                # (the paper) or "trapezoidal" (half at the
                                                # departure, half at the arrival); see solver.py
         "blend_cfl": (list, [2.0, 4.0]),             # "blend": path rule up to the first local
                                                     # CFL, trapezoidal from the second
-        "halves_extrapolation": (float, 0.0),   # the trapezoidal halves' field at t^n + b dt:
-                                                # split^n + b (split^n - split^{n-1}); 0: at t^n
+        "halves_extrapolation": (float, 0.5),   # the trapezoidal halves' pressure part at t^n + b dt:
+                                                # Pi^n + b (Pi^n - Pi^{n-1}), Pi = M_L^-1 G p; 0: at t^n
         "pressure_offcentring": (float, 0.0),       # trapezoidal weights 1/2 - e (departure), 1/2 + e
                                                     # (arrival); e > 0 damps the kl = pi mode
         "viscous": (str, "with_pressure"),  # K V^n: "with_pressure" (split like grad p^n: along

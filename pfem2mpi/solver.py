@@ -10,7 +10,7 @@ Notation (P1 velocity V and pressure p on the nodes, rho and mu constant):
        material acceleration, extrapolated from the interior where the flow crosses the boundary
        (boundary_accel.py; all of it along the path, also for pressure_gradient = "trapezoidal")
   II   particles follow V^n with sub-steps, integrating x and v along the same path (X-IVAS);
-       by default V and a are extrapolated to t^{n+1/2} (V^n + e (V^n - V^{n-1}), e = 1/2),
+       V and a are extrapolated to t^n + e dt (V^n + e (V^n - V^{n-1}); default e = 0.55),
        the viscous part of a to t^{n+1/2-theta_v} (solver.viscous_time, below)
   III  the particle increments v_p - V^n(x_p) are projected to the nodes:  dV^
   IV   [rho M + theta dt K] dV = rho M dV^             (implicit viscous correction)
@@ -30,9 +30,9 @@ theta = 1 for both, because with 1/2
 - the viscous increment, explicit along the particle paths and implicit at the nodes, lets a
   slow instability grow (measured: DFG 2D-1 at dt = 0.02 leaves its steady state after t = 4 and
   starts shedding at Re = 20), while theta = 1 holds c_D steady.
-The streamline extrapolation (solver.streamline_extrapolation, 0 = the paper's V^n) makes the
-trajectories and the acceleration integral second order in time; measured on DFG 2D-2 at
-dt = 0.005 (max CFL 3.7): c_L max 1.35 -> 1.06, c_D max 3.33 -> 3.24, St 0.295 -> 0.302.
+The streamline extrapolation (solver.streamline_extrapolation, 0 = the paper's V^n; 1/2 makes the
+trajectories and the acceleration integral second order in time); measured on DFG 2D-2 at
+dt = 0.005 (max CFL 3.7), 0 -> 1/2: c_L max 1.35 -> 1.06, c_D max 3.33 -> 3.24, St 0.295 -> 0.302.
 Where grad p^n acts on the particles (solver.pressure_gradient):
 - "path" (the paper): integrated along the streamline with the viscous part, inside a^n.  With
   the increment dp at the arrival, a pressure wave exp(ikx) of p^n leaves the factor
@@ -55,10 +55,12 @@ Where grad p^n acts on the particles (solver.pressure_gradient):
   as accurate as "path" on DFG 2D-2 at dt 0.005 (c_L max 1.043 / 1.060) and as stable as
   "trapezoidal" on the Re 1000 mesh (100 time units at max CFL 13-14); see the README.  At
   dt 0.01 on DFG 2D-2 (max CFL 6.7) it gives c_L max +0.3% but St -3.1% (path: +13%, +0.6%).
-  The halves take grad p^n (solver.halves_extrapolation = 0) while the path share is at
-  t^n + e dt; b > 0 moves the halves' pressure part to t^n + b dt (Solver.halves_field): on the
-  52k-triangle DFG 2D-2 mesh at max CFL 9.2, b = 1/2 with e = 0.55 gives St +0.1%, c_L max
-  -1.5% where b = 0 gives -3.4%, -9.8% (README, Validation).
+  The path share is at t^n + e dt; the halves' pressure part at t^n + b dt
+  (solver.halves_extrapolation = b, Solver.halves_field; b = 0: grad p^n as before 2026-12-22).
+  The defaults b = 1/2, e = 0.55 (README, Validation): DFG 2D-2 on the 52k-triangle mesh at
+  max CFL 9.2 St +0.1%, c_L max -1.5% (b = 0, e = 1/2: -3.4%, -9.8%); on the default mesh at
+  dt 0.005 all three inside the published intervals (b = 0, e = 1/2: c_L max +2.9%).  e > 1/2
+  is first order in time (Taylor-Green, README: the cost on the finest mesh).
 The viscous force K V^n (solver.viscous) is explicit along the path and implicit in IV, the
 same structure as grad p^n: a mode exp(ikx) of V^n returns as
 g = [S + b (1 - F)] / (1 + b), S = exp(-ik D) the advection, b = dt nu k^2, F as above; for

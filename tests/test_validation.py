@@ -2,7 +2,9 @@
 reference data with their sources):
 
 - lid-driven cavity, Re = 100 and 1000: centre-line velocities against Ghia, Ghia & Shin (1982);
-- DFG 2D-1 (Schafer & Turek 1996): drag coefficient within 1% of 5.57953523384.
+- DFG 2D-1 (Schafer & Turek 1996): drag coefficient within 1% of 5.57953523384;
+- DFG 2D-2 (Schafer & Turek 1996), the default case as shipped: c_D max, c_L max and St inside
+  the published intervals.
 """
 import csv
 import json
@@ -62,3 +64,24 @@ def test_dfg_2d1_drag_within_one_percent(tmp_path):
     print(f"DFG 2D-1: cd = {cd:.5f} (reference {ref['c_D']}), max CFL {s['cfl_max']:.2f}")
     assert abs(cd - ref["c_D"]) / ref["c_D"] < 0.01
     assert s["cfl_max"] > 1.0   # large steps, not an explicit-scheme time step
+
+
+@pytest.mark.slow
+def test_dfg_2d2_inside_the_published_intervals(tmp_path):
+    """The default case (23,780 triangles, dt 0.005, max CFL 3.9) to t = 10, statistics over
+    [7, 10], without its field outputs and checkpoints.  Measured 2026-12-22 (2 ranks, the
+    defaults halves_extrapolation = 0.5, streamline_extrapolation = 0.55): 3.2226 / 1.0074 /
+    0.3043; with the defaults of before (0, 0.5) the lift's peak was outside, 1.0290."""
+    r = mpirun(2, [os.path.join(ROOT, "cases", "dfg_2d2.toml"), "--out", str(tmp_path), "--quiet",
+                   "--set", "output.every=100000", "--set", "checkpoint.every=100000"],
+               env={"PFEM2MPI_CACHE": str(tmp_path / "cache")}, timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    f = s["forces"]["cylinder"]
+    ref = json.load(open(os.path.join(DATA, "schafer_turek_2d1_2d2.json")))["2D-2"]
+    print(f"DFG 2D-2: c_D max {f['cd_max']:.4f}, c_L max {f['cl_max']:.4f}, St {f['strouhal']:.4f}, "
+          f"max CFL {s['cfl_max']:.2f}")
+    assert ref["c_D_max"][0] <= f["cd_max"] <= ref["c_D_max"][1]
+    assert ref["c_L_max"][0] <= f["cl_max"] <= ref["c_L_max"][1]
+    assert ref["St"][0] <= f["strouhal"] <= ref["St"][1]
+    assert s["cfl_max"] > 3.5            # the large-step regime: icoFoam needs Courant 1 here
