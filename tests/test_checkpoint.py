@@ -354,7 +354,7 @@ def test_exact_continuation_halves_extrapolated(base):
     """With solver.halves_extrapolation the state includes M_L^-1 G p^{n-1}: the checkpoint
     stores it and the restart continues bit for bit (1 rank), as the run without it would not
     (a restart that dropped it: the forces of the first step after differ)."""
-    opt = ["--set", "solver.halves_extrapolation=0.5", "--set", "checkpoint.every=3"]
+    opt = ["--set", "solver.halves_extrapolation=0.5", "--set", "checkpoint.every=3"]  # the default
     ref, cont = base / "halves_ref", base / "halves_cont"
     run(1, ref, "--steps", "6", *opt)
     with h5py.File(ckpt(ref, 3), "r") as f:
@@ -381,10 +381,10 @@ def test_exact_continuation_halves_extrapolated(base):
 
 def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     """A case written before mesh.max_cells and initial.pressure existed still matches the same
-    case now (the absent keys count as their defaults); one written before solver.viscous and
-    solver.boundary_acceleration and solver.viscous_time ran with the behaviour of then ("path",
-    "time_derivative", "first_order"), so today's defaults differ from it and the restart is
-    refused, naming the keys."""
+    case now (the absent keys count as their defaults); one written before solver.viscous,
+    solver.boundary_acceleration, solver.viscous_time and solver.halves_extrapolation ran with
+    the behaviour of then ("path", "time_derivative", "first_order", 0), so today's defaults
+    differ from it and the restart is refused, naming the keys."""
     from pfem2mpi.checkpoint import case_differences
     from pfem2mpi.config import load_case
     new = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"))
@@ -392,12 +392,14 @@ def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     del old["mesh"]["max_cells"], old["initial"]["pressure"]
     assert case_differences(old, new) == []
     del old["solver"]["viscous"], old["solver"]["boundary_acceleration"], old["solver"]["viscous_time"]
+    del old["solver"]["halves_extrapolation"]
     assert case_differences(old, new) == [
         "solver.boundary_acceleration: 'time_derivative' in the checkpoint, 'extrapolated' now",
+        "solver.halves_extrapolation: 0.0 in the checkpoint, 0.5 now",
         "solver.viscous: 'path' in the checkpoint, 'with_pressure' now",
         "solver.viscous_time: 'first_order' in the checkpoint, 'centred' now"]
     new["solver"]["viscous"], new["solver"]["boundary_acceleration"] = "path", "time_derivative"
-    new["solver"]["viscous_time"] = "first_order"
+    new["solver"]["viscous_time"], new["solver"]["halves_extrapolation"] = "first_order", 0.0
     assert case_differences(old, new) == []
 
 
