@@ -71,25 +71,28 @@ def taylor_green(tmp_path_factory):
 
 @pytest.mark.mpi
 def test_taylor_green_vortex_carried_through_the_boundary(taylor_green):
-    """h = 0.05 at max CFL 1.2 and 0.6 (measured 9.20e-3, 4.74e-3; with the viscous force of
-    before, solver.viscous_time = "first_order": 2.07e-2, 9.84e-3)."""
+    """h = 0.05 at max CFL 1.2 and 0.6 (measured 8.71e-3, 4.57e-3 with the defaults of
+    2026-12-22; 9.20e-3, 4.74e-3 with streamline_extrapolation 0.5 and halves_extrapolation 0;
+    with the viscous force of before, solver.viscous_time = "first_order": 2.07e-2, 9.84e-3)."""
     r1, r2 = taylor_green[0.05, 1.0], taylor_green[0.05, 0.5]
     assert 1.0 < r1["cfl_max"] < 1.3 and 0.5 < r2["cfl_max"] < 0.65
-    assert r1["l2"] < 0.0097 and r2["l2"] < 0.005            # measured 0.00920, 0.00474
-    assert r1["rms_boundary"] < 3.0 * r1["rms_interior"]     # measured 0.81
+    assert r1["l2"] < 0.0097 and r2["l2"] < 0.005            # measured 0.00871, 0.00457
+    assert r1["rms_boundary"] < 3.0 * r1["rms_interior"]     # measured 0.86
 
 
 @pytest.mark.mpi
 def test_taylor_green_is_second_order_in_space_and_time(taylor_green):
-    """At max CFL 2.3 from h = 0.1 to 0.05: order 1.93 (first_order viscous time: 1.37).  On
+    """At max CFL 2.3 from h = 0.1 to 0.05: order 1.92 (first_order viscous time: 1.37).  On
     h = 0.05 against dt (max CFL 2.3 / 1.2 / 0.6): the error's change from one dt to the next
-    falls by 3.6 as dt halves, time order 1.85 over a spatial floor of about 3e-3 (first_order:
-    2.2, i.e. order 1.1)."""
+    falls by 3.9 as dt halves, time order 1.98 over a spatial floor of about 3e-3 (first_order:
+    2.2, i.e. order 1.1).  The default streamline_extrapolation 0.55 is first order in time
+    with a small constant: it shows on finer meshes (README: h = 0.0125, order 1.77 from
+    0.025), not on these."""
     import math
     a, b = taylor_green[0.1, 2.0], taylor_green[0.05, 2.0]
-    assert math.log(a["l2"] / b["l2"]) / math.log(2.0) > 1.85    # measured 1.93
+    assert math.log(a["l2"] / b["l2"]) / math.log(2.0) > 1.85    # measured 1.92
     e2, e1, e05 = (taylor_green[0.05, c]["l2"] for c in (2.0, 1.0, 0.5))
-    assert math.log((e2 - e1) / (e1 - e05)) / math.log(2.0) > 1.7  # measured 1.85
+    assert math.log((e2 - e1) / (e1 - e05)) / math.log(2.0) > 1.7  # measured 1.98
 
 
 @pytest.mark.mpi
