@@ -445,7 +445,7 @@ class Solver:
 
     def acceleration(self, s, VD0, VD1):
         """I: the nodal acceleration A and the projected pressure gradient Pi = M_L^-1 G p^n;
-        returns the fields the particles follow: V^n and a^n, or extrapolated to t^{n+1/2}."""
+        returns the fields the particles follow: V^n and a^n, or extrapolated to t^n + e dt."""
         mesh, ops, bc, dt = self.mesh, self.ops, self.bc, self.dt
         e = self.extrapolation
         extrapolate = e and s.V_prev is not None

@@ -69,9 +69,12 @@ def test_dfg_2d1_drag_within_one_percent(tmp_path):
 @pytest.mark.slow
 def test_dfg_2d2_inside_the_published_intervals(tmp_path):
     """The default case (23,780 triangles, dt 0.005, max CFL 3.9) to t = 10, statistics over
-    [7, 10], without its field outputs and checkpoints.  Measured 2026-12-22 (2 ranks, the
-    defaults halves_extrapolation = 0.5, streamline_extrapolation = 0.55): 3.2226 / 1.0074 /
-    0.3043; with the defaults of before (0, 0.5) the lift's peak was outside, 1.0290."""
+    [7, 10], without its field outputs and periodic checkpoints (the one at the end stays).
+    Measured 2026-12-22 (2 ranks, the defaults halves_extrapolation = 0.5,
+    streamline_extrapolation = 0.55): 3.2226 / 1.0074 / 0.3043, c_D max and c_L max 0.0026
+    inside their bounds (the run is the same on any rank count, so the margin is not noise: a
+    change of the scheme that moves them shows here); with the defaults of before (0, 0.5) the
+    lift's peak was outside, 1.0290."""
     r = mpirun(2, [os.path.join(ROOT, "cases", "dfg_2d2.toml"), "--out", str(tmp_path), "--quiet",
                    "--set", "output.every=100000", "--set", "checkpoint.every=100000"],
                env={"PFEM2MPI_CACHE": str(tmp_path / "cache")}, timeout=1200)
@@ -79,6 +82,7 @@ def test_dfg_2d2_inside_the_published_intervals(tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())
     f = s["forces"]["cylinder"]
     ref = json.load(open(os.path.join(DATA, "schafer_turek_2d1_2d2.json")))["2D-2"]
+    assert f["strouhal"] is not None, f          # shedding found in the window
     print(f"DFG 2D-2: c_D max {f['cd_max']:.4f}, c_L max {f['cl_max']:.4f}, St {f['strouhal']:.4f}, "
           f"max CFL {s['cfl_max']:.2f}")
     assert ref["c_D_max"][0] <= f["cd_max"] <= ref["c_D_max"][1]
