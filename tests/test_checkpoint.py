@@ -64,11 +64,17 @@ def forces(d):
 
 
 def assert_close(a, b, rtol, exact=False):
-    for k in ("fx", "fy", "cd", "cl"):
-        if exact:
-            assert np.array_equal(a[k], b[k]), k
-        else:
-            assert np.abs(a[k] - b[k]).max() <= rtol * np.abs(a[k]).max(), k
+    """Forces equal bit for bit, or to rtol of the force's magnitude (drag and lift together:
+    the round-off of the surface sums is relative to their terms, and in these 12 steps from
+    rest the lift is 1e-3 of the drag, so rtol of the lift alone would ask for less than one
+    ulp of the sums; measured on 2 ranks: |d fy| 2.7e-15, 1e-12 of max |fy| 2.3e-15)."""
+    for pair in (("fx", "fy"), ("cd", "cl")):
+        scale = max(np.abs(a[k]).max() for k in pair)
+        for k in pair:
+            if exact:
+                assert np.array_equal(a[k], b[k]), k
+            else:
+                assert np.abs(a[k] - b[k]).max() <= rtol * scale, k
 
 
 @pytest.mark.mpi
