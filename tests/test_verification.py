@@ -81,7 +81,7 @@ def test_taylor_green_vortex_carried_through_the_boundary(taylor_green):
 
 
 @pytest.mark.mpi
-def test_taylor_green_is_second_order_in_space_and_time(taylor_green):
+def test_taylor_green_orders_in_space_and_time_on_coarse_meshes(taylor_green):
     """At max CFL 2.3 from h = 0.1 to 0.05: order 1.92 (first_order viscous time: 1.37).  On
     h = 0.05 against dt (max CFL 2.3 / 1.2 / 0.6): the error's change from one dt to the next
     falls by 3.9 as dt halves, time order 1.98 over a spatial floor of about 3e-3 (first_order:
