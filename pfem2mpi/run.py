@@ -99,17 +99,18 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
                                                             out_dir))
     remove = on_root(comm, io.claim, out_dir, overwrite, case.get("source"),
                      int(ck_attrs["step"]) if continuing else None)
-    warmup(comm)
     if comm.rank == 0:
         import gmsh  # noqa: F401  (rank 0 reads the mesh: the library, ~50 MB resident, is start-up)
     rss0 = rss_mb()
     # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
     mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None,
                      allow_geo=allow_geo)
-    if mesh.dim == 3:
-        r = rss_mb()
-        warmup(comm, 3)
-        rss0 += rss_mb() - r     # the 3D kernels' code is start-up, not the mesh's
+    # the kernels after the mesh and its boundary names are checked (no numba before this), so
+    # that a bad mesh fails in seconds; their code is start-up, not the mesh's
+    r = rss_mb()
+    for dim in range(2, mesh.dim + 1):
+        warmup(comm, dim)
+    rss0 += rss_mb() - r
     solver = Solver(mesh, case)
     solver.counters.start_rss_mb = rss0
     try:

@@ -22,6 +22,11 @@ CASES = {"dfg_2d1": [], "dfg_2d2": ["--set", "time.dt=0.01"],
          "dfg_2d2 blend": ["--set", "time.dt=0.02"],
          "dfg_2d2 path": ["--set", "time.dt=0.01", "--set", "solver.pressure_gradient='path'"],
          "dfg_2d2 viscous on the mesh": ["--set", "time.dt=0.01", "--set", "solver.viscous='mesh'"]}
+# the rank counts each case runs on: the scheme variants differ from the default only inside a
+# rank's own cells, so 1 and 2 ranks show they are rank independent; 3 ranks (a rank with two
+# neighbours, multi-hop migration at CFL 4) run for the two cases and the default scheme at dt 0.02
+RANKS = {name: (1, 2) for name in CASES}
+RANKS.update({"dfg_2d1": (1, 2, 3), "dfg_2d2": (1, 2, 3), "dfg_2d2 blend": (1, 2, 3)})
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
@@ -30,7 +35,7 @@ def runs(request, tmp_path_factory):
     base = tmp_path_factory.mktemp(name.replace(" ", "_"))
     env = {"PFEM2MPI_CACHE": str(base / "cache")}
     out = {}
-    for n in (1, 2, 3):
+    for n in RANKS[name]:
         d = base / f"n{n}"
         r = mpirun(n, [os.path.join(ROOT, "cases", f"{name.split()[0]}.toml"), "--out", str(d)]
                    + COARSE + CASES[name], env=env)
@@ -42,80 +47,85 @@ def runs(request, tmp_path_factory):
     return out
 
 
-@pytest.mark.mpi
-@pytest.mark.parametrize("n", [2, 3])
-def test_fields_agree_across_rank_counts(runs, n):
-    a, b = runs[1]["fields"], runs[n]["fields"]
-    assert a["step"] == b["step"] == 20
-    for k in ("velocity", "pressure"):
-        scale = np.abs(a[k]).max()
-        assert np.abs(a[k] - b[k]).max() <= 1e-10 * scale, k
+def parallel(runs):
+    """The rank counts above 1 that the case ran on."""
+    return [n for n in sorted(runs) if n > 1]
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [2, 3])
-def test_forces_agree_across_rank_counts(runs, n):
-    a, b = runs[1]["forces"], runs[n]["forces"]
-    assert len(a["cd"]) == len(b["cd"]) == 20
-    for k in ("cd", "cl"):
-        x, y = np.array(a[k]), np.array(b[k])
-        assert np.abs(x - y).max() <= 1e-10 * np.abs(x).max(), k
+def test_fields_agree_across_rank_counts(runs):
+    for n in parallel(runs):
+        a, b = runs[1]["fields"], runs[n]["fields"]
+        assert a["step"] == b["step"] == 20
+        for k in ("velocity", "pressure"):
+            scale = np.abs(a[k]).max()
+            assert np.abs(a[k] - b[k]).max() <= 1e-10 * scale, (n, k)
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [2, 3])
-def test_cfl_is_logged_every_step(runs, n):
-    a, b = runs[1]["steps"], runs[n]["steps"]
-    assert a.shape == b.shape == (20, 5)
-    assert np.array_equal(a[:, 0], np.arange(1, 21))
-    assert (a[:, 2] > a[:, 3]).all() and a[:, 3].min() > 0          # max > mean > 0
-    assert np.allclose(a[:, 2:4], b[:, 2:4], rtol=1e-10)
-    assert np.array_equal(a[:, 4], b[:, 4])                        # particles alive
+def test_forces_agree_across_rank_counts(runs):
+    for n in parallel(runs):
+        a, b = runs[1]["forces"], runs[n]["forces"]
+        assert len(a["cd"]) == len(b["cd"]) == 20
+        for k in ("cd", "cl"):
+            x, y = np.array(a[k]), np.array(b[k])
+            assert np.abs(x - y).max() <= 1e-10 * np.abs(x).max(), (n, k)
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [1, 2, 3])
-def test_halo_counts_in_the_summary(runs, n):
+def test_cfl_is_logged_every_step(runs):
+    for n in parallel(runs):
+        a, b = runs[1]["steps"], runs[n]["steps"]
+        assert a.shape == b.shape == (20, 5)
+        assert np.array_equal(a[:, 0], np.arange(1, 21))
+        assert (a[:, 2] > a[:, 3]).all() and a[:, 3].min() > 0          # max > mean > 0
+        assert np.allclose(a[:, 2:4], b[:, 2:4], rtol=1e-10)
+        assert np.array_equal(a[:, 4], b[:, 4])                        # particles alive
+
+
+@pytest.mark.mpi
+def test_halo_counts_in_the_summary(runs):
     """summary.json "halo" (the README's communication model): owned cells and nodes add up
     to the mesh; one rank has no ghosts or neighbours and sends nothing; on 2 and 3 ranks every
     rank has a ghost layer and 1 .. n - 1 neighbours, the particles sent per step add up to the
     migration total over the 20 steps, 61 bytes each (2D), and the ghost exchanges per step do
     not depend on the rank count (the same stages run)."""
     from pfem2mpi.migration import wire
-    s, h = runs[n]["summary"], runs[n]["summary"]["halo"]
-    assert len(h["cells_owned"]) == n
-    assert sum(h["cells_owned"]) == s["cells"] and sum(h["nodes_owned"]) == s["nodes"]
-    sent = np.array(h["particles_sent_per_step"])
-    if n == 1:
-        assert h["cells_ghost"] == [0] and h["nodes_ghost"] == [0] and h["neighbours"] == [0]
-        assert sent.tolist() == [0.0] and h["rounds_per_step"] == 1.0
-    else:
-        assert min(h["cells_ghost"]) > 0 and min(h["nodes_ghost"]) > 0
-        assert 1 <= min(h["neighbours"]) and max(h["neighbours"]) <= n - 1
-        assert abs(sent.sum() * 20 - s["migration"]["sent"]) < 1e-6 and sent.sum() > 0
-        assert np.allclose(h["bytes_sent_per_step"], wire(2).itemsize * sent)
-        assert h["rounds_per_step"] > 1.0          # a round to send, one to see none left
-    g1 = runs[1]["summary"]["halo"]["ghost_exchanges_per_step"]
-    assert h["ghost_exchanges_per_step"] == g1 and g1["forward"] >= 5 and g1["reverse"] >= 1
+    for n in sorted(runs):
+        s, h = runs[n]["summary"], runs[n]["summary"]["halo"]
+        assert len(h["cells_owned"]) == n
+        assert sum(h["cells_owned"]) == s["cells"] and sum(h["nodes_owned"]) == s["nodes"]
+        sent = np.array(h["particles_sent_per_step"])
+        if n == 1:
+            assert h["cells_ghost"] == [0] and h["nodes_ghost"] == [0] and h["neighbours"] == [0]
+            assert sent.tolist() == [0.0] and h["rounds_per_step"] == 1.0
+        else:
+            assert min(h["cells_ghost"]) > 0 and min(h["nodes_ghost"]) > 0
+            assert 1 <= min(h["neighbours"]) and max(h["neighbours"]) <= n - 1
+            assert abs(sent.sum() * 20 - s["migration"]["sent"]) < 1e-6 and sent.sum() > 0
+            assert np.allclose(h["bytes_sent_per_step"], wire(2).itemsize * sent)
+            assert h["rounds_per_step"] > 1.0          # a round to send, one to see none left
+        g1 = runs[1]["summary"]["halo"]["ghost_exchanges_per_step"]
+        assert h["ghost_exchanges_per_step"] == g1 and g1["forward"] >= 5 and g1["reverse"] >= 1
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [1, 2, 3])
-def test_particle_balance_exact(runs, n):
-    bal = runs[n]["summary"]["particle_balance"]
-    assert bal["seeded"] - bal["outflow"] - bal["deleted"] == bal["alive"]
-    assert bal == runs[1]["summary"]["particle_balance"]
-    assert bal["outflow"] > 0
-    if n > 1:   # particles really crossed between ranks
-        assert runs[n]["summary"]["migration"]["sent"] > 0
-        mig = runs[n]["summary"]["migration"]
-        assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n   # per rank (the estimate
-        # itself: tests/test_particles.py, on a stub communicator)
-    # the kernel's own rate: its seconds are a part of stage II's on every rank
-    s = runs[n]["summary"]
-    assert 0 < s["substeps_per_second_per_core_kernel"] < float("inf")
-    if n == 1:
-        assert s["substeps_per_second_per_core_kernel"] >= s["substeps_per_second_per_core"]
+def test_particle_balance_exact(runs):
+    for n in sorted(runs):
+        bal = runs[n]["summary"]["particle_balance"]
+        assert bal["seeded"] - bal["outflow"] - bal["deleted"] == bal["alive"]
+        assert bal == runs[1]["summary"]["particle_balance"]
+        assert bal["outflow"] > 0
+        if n > 1:   # particles really crossed between ranks
+            assert runs[n]["summary"]["migration"]["sent"] > 0
+            mig = runs[n]["summary"]["migration"]
+            assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n   # per rank (the estimate
+            # itself: tests/test_particles.py, on a stub communicator)
+        # the kernel's own rate: its seconds are a part of stage II's on every rank
+        s = runs[n]["summary"]
+        assert 0 < s["substeps_per_second_per_core_kernel"] < float("inf")
+        if n == 1:
+            assert s["substeps_per_second_per_core_kernel"] >= s["substeps_per_second_per_core"]
 
 
 DMPLEX_CHECK = """
