@@ -75,10 +75,10 @@ BAD = {
                            "fluid.viscosity = -0.01: must be positive"),
     "zero dt": (edit(CAVITY, "dt = 0.02", "dt = 0"), None, [], "time.dt = 0.0: must be positive"),
     "boundary not in mesh": (CAVITY + "\n[boundary.top]\nvelocity = [0, 0]\n", None, [],
-                             "boundary ['top'] named in the case is not a physical group"),
+                             "case.toml: boundary ['top'] named in the case is not a physical group"),
     "mesh boundary without condition": (
         edit(CAVITY, "[boundary.walls]\nvelocity = [0.0, 0.0]\n", ""), None, [],
-        "mesh boundary ['walls']"),
+        "case.toml: mesh boundary ['walls']"),
     "missing mesh file": (SQUARE, None, [], "square.msh does not exist"),
     "mesh without physical names": (SQUARE, msh((0.5, 0.5), names=False), [], "physical"),
     "inverted element": (SQUARE, msh((1.5, 0.5)), [], "inverted (folded) triangle"),
