@@ -104,6 +104,10 @@ SCHEMA = {
         "last_good": (bool, True),        # keep a copy of the state before each step, so that a
                                           # failed step checkpoints the last good one (costs one
                                           # copy of the particles: 57-73 bytes each)
+        "rebalance": (bool, True),        # a restart on 2+ ranks partitions on the checkpoint's
+                                          # flow (balance); false: as a fresh start does, so that
+                                          # a chain of restarts on one rank count continues the
+                                          # first run bit for bit
     },
     "reference": {},  # free: published values, numbers or [low, high]
 }

@@ -103,8 +103,9 @@ def run(comm, case, out_dir, max_steps=None, quiet=False, restart=None, max_wall
         import gmsh  # noqa: F401  (rank 0 reads the mesh: the library, ~50 MB resident, is start-up)
     rss0 = rss_mb()
     # a restart balances the partition on the checkpoint's flow (streamline sub-steps per cell)
-    mesh = load_mesh(comm, case, velocity_from=ck_path if restart is not None else None,
-                     allow_geo=allow_geo)
+    # unless checkpoint.rebalance is false (then the fresh start's partition: bitwise continuation)
+    rebalance = restart is not None and case["checkpoint"]["rebalance"]
+    mesh = load_mesh(comm, case, velocity_from=ck_path if rebalance else None, allow_geo=allow_geo)
     # the kernels after the mesh and its boundary names are checked (no numba before this), so
     # that a bad mesh fails in seconds; their code is start-up, not the mesh's
     r = rss_mb()

@@ -1,10 +1,11 @@
 """Checkpoints, restarts and the XDMF field series (DFG 2D-2 on a coarse mesh, dt 0.01).
 
 Tolerances
-- Same rank count: a restarted run continues the uninterrupted one to 1e-12 relative in forces
-  and fields.  On 1 rank it is bitwise identical (asserted).  On 2 ranks two identical runs
-  already differ by ~1e-15 relative: MUMPS's parallel factorisation is not bitwise reproducible
-  run to run (with -pc_factor_mat_solver_type superlu_dist two runs are identical).
+- Same rank count: a restarted run continues the uninterrupted one bit for bit on 1 rank, and on
+  2 ranks with checkpoint.rebalance = false (the fresh start's partition: two identical 2-rank
+  runs are bitwise identical too).  With the default rebalance the restart partitions on the
+  checkpoint's flow, so its sums run in another order: 1e-12 relative in forces and fields
+  (measured 2.7e-15 in the lift, 5e-14 in the force coefficients).
 - Across rank counts: the particle set after a restart is identical (ids, positions,
   velocities, bitwise) and forces over the next steps agree to 1e-10 relative (measured ~1e-15,
   the round-off of parallel sums, as in test_mpi).
@@ -78,20 +79,25 @@ def assert_close(a, b, rtol, exact=False):
 
 
 @pytest.mark.mpi
-@pytest.mark.parametrize("n", [1, 2])
-def test_exact_continuation_same_rank_count(reference, base, n):
-    d = base / f"cont{n}"
+@pytest.mark.parametrize("n, rebalance", [(1, True), (2, True), (2, False)])
+def test_exact_continuation_same_rank_count(reference, base, n, rebalance):
+    d = base / f"cont{n}_{rebalance}"
     run(n, d, "--restart", ckpt(reference[n], N), "--steps", str(N), "--set",
-        f"checkpoint.every={N}")
+        f"checkpoint.every={N}", "--set", f"checkpoint.rebalance={str(rebalance).lower()}")
     a, b = forces(reference[n]), forces(d)
     # the CSV is continued: every step once, in order
     assert np.array_equal(b["step"], np.arange(1, 2 * N + 1))
     assert np.array_equal(a["time"], b["time"])
-    assert_close(a, b, 1e-12, exact=(n == 1))
+    exact = n == 1 or not rebalance
+    assert_close(a, b, 1e-12, exact=exact)
     fa, fb = read_fields(reference[n]), read_fields(d)
     for k in ("velocity", "pressure"):
         err = np.abs(fa[k] - fb[k]).max() / np.abs(fa[k]).max()
-        assert err <= (0.0 if n == 1 else 1e-12), (k, err)
+        assert err <= (0.0 if exact else 1e-12), (k, err)
+    # the partition: the fresh start's without rebalancing, the checkpoint flow's with it
+    ha = json.loads((reference[n] / "summary.json").read_text())["halo"]["cells_owned"]
+    hb = json.loads((d / "summary.json").read_text())["halo"]["cells_owned"]
+    assert (ha == hb) == (n == 1 or not rebalance), (ha, hb)
     sa = json.loads((reference[n] / "summary.json").read_text())
     sb = json.loads((d / "summary.json").read_text())
     assert sa["particle_balance"] == sb["particle_balance"]
