@@ -94,12 +94,12 @@ def test_exact_continuation_same_rank_count(reference, base, n, rebalance):
     for k in ("velocity", "pressure"):
         err = np.abs(fa[k] - fb[k]).max() / np.abs(fa[k]).max()
         assert err <= (0.0 if exact else 1e-12), (k, err)
-    # the partition: the fresh start's without rebalancing, the checkpoint flow's with it
-    ha = json.loads((reference[n] / "summary.json").read_text())["halo"]["cells_owned"]
-    hb = json.loads((d / "summary.json").read_text())["halo"]["cells_owned"]
-    assert (ha == hb) == (n == 1 or not rebalance), (ha, hb)
     sa = json.loads((reference[n] / "summary.json").read_text())
     sb = json.loads((d / "summary.json").read_text())
+    # the partition: the fresh start's without rebalancing; with it, the checkpoint flow's
+    # (on this case 2189 / 2206 cells against the fresh start's 2245 / 2150: deterministic)
+    ha, hb = sa["halo"]["cells_owned"], sb["halo"]["cells_owned"]
+    assert (ha == hb) == (n == 1 or not rebalance), (ha, hb)
     assert sa["particle_balance"] == sb["particle_balance"]
     assert sb["first_step"] == N and sb["steps"] == 2 * N
 

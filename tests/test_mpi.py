@@ -56,7 +56,7 @@ def parallel(runs):
 def test_fields_agree_across_rank_counts(runs):
     for n in parallel(runs):
         a, b = runs[1]["fields"], runs[n]["fields"]
-        assert a["step"] == b["step"] == 20
+        assert a["step"] == b["step"] == 20, n
         for k in ("velocity", "pressure"):
             scale = np.abs(a[k]).max()
             assert np.abs(a[k] - b[k]).max() <= 1e-10 * scale, (n, k)
@@ -66,7 +66,7 @@ def test_fields_agree_across_rank_counts(runs):
 def test_forces_agree_across_rank_counts(runs):
     for n in parallel(runs):
         a, b = runs[1]["forces"], runs[n]["forces"]
-        assert len(a["cd"]) == len(b["cd"]) == 20
+        assert len(a["cd"]) == len(b["cd"]) == 20, n
         for k in ("cd", "cl"):
             x, y = np.array(a[k]), np.array(b[k])
             assert np.abs(x - y).max() <= 1e-10 * np.abs(x).max(), (n, k)
@@ -76,11 +76,11 @@ def test_forces_agree_across_rank_counts(runs):
 def test_cfl_is_logged_every_step(runs):
     for n in parallel(runs):
         a, b = runs[1]["steps"], runs[n]["steps"]
-        assert a.shape == b.shape == (20, 5)
+        assert a.shape == b.shape == (20, 5), n
         assert np.array_equal(a[:, 0], np.arange(1, 21))
         assert (a[:, 2] > a[:, 3]).all() and a[:, 3].min() > 0          # max > mean > 0
-        assert np.allclose(a[:, 2:4], b[:, 2:4], rtol=1e-10)
-        assert np.array_equal(a[:, 4], b[:, 4])                        # particles alive
+        assert np.allclose(a[:, 2:4], b[:, 2:4], rtol=1e-10), n
+        assert np.array_equal(a[:, 4], b[:, 4]), n                     # particles alive
 
 
 @pytest.mark.mpi
@@ -93,39 +93,39 @@ def test_halo_counts_in_the_summary(runs):
     from pfem2mpi.migration import wire
     for n in sorted(runs):
         s, h = runs[n]["summary"], runs[n]["summary"]["halo"]
-        assert len(h["cells_owned"]) == n
-        assert sum(h["cells_owned"]) == s["cells"] and sum(h["nodes_owned"]) == s["nodes"]
+        assert len(h["cells_owned"]) == n, n
+        assert sum(h["cells_owned"]) == s["cells"] and sum(h["nodes_owned"]) == s["nodes"], n
         sent = np.array(h["particles_sent_per_step"])
         if n == 1:
-            assert h["cells_ghost"] == [0] and h["nodes_ghost"] == [0] and h["neighbours"] == [0]
-            assert sent.tolist() == [0.0] and h["rounds_per_step"] == 1.0
+            assert h["cells_ghost"] == [0] and h["nodes_ghost"] == [0] and h["neighbours"] == [0], n
+            assert sent.tolist() == [0.0] and h["rounds_per_step"] == 1.0, n
         else:
-            assert min(h["cells_ghost"]) > 0 and min(h["nodes_ghost"]) > 0
-            assert 1 <= min(h["neighbours"]) and max(h["neighbours"]) <= n - 1
-            assert abs(sent.sum() * 20 - s["migration"]["sent"]) < 1e-6 and sent.sum() > 0
-            assert np.allclose(h["bytes_sent_per_step"], wire(2).itemsize * sent)
-            assert h["rounds_per_step"] > 1.0          # a round to send, one to see none left
+            assert min(h["cells_ghost"]) > 0 and min(h["nodes_ghost"]) > 0, n
+            assert 1 <= min(h["neighbours"]) and max(h["neighbours"]) <= n - 1, n
+            assert abs(sent.sum() * 20 - s["migration"]["sent"]) < 1e-6 and sent.sum() > 0, n
+            assert np.allclose(h["bytes_sent_per_step"], wire(2).itemsize * sent), n
+            assert h["rounds_per_step"] > 1.0, n  # a round to send, one to see none left
         g1 = runs[1]["summary"]["halo"]["ghost_exchanges_per_step"]
-        assert h["ghost_exchanges_per_step"] == g1 and g1["forward"] >= 5 and g1["reverse"] >= 1
+        assert h["ghost_exchanges_per_step"] == g1 and g1["forward"] >= 5 and g1["reverse"] >= 1, n
 
 
 @pytest.mark.mpi
 def test_particle_balance_exact(runs):
     for n in sorted(runs):
         bal = runs[n]["summary"]["particle_balance"]
-        assert bal["seeded"] - bal["outflow"] - bal["deleted"] == bal["alive"]
-        assert bal == runs[1]["summary"]["particle_balance"]
-        assert bal["outflow"] > 0
+        assert bal["seeded"] - bal["outflow"] - bal["deleted"] == bal["alive"], n
+        assert bal == runs[1]["summary"]["particle_balance"], n
+        assert bal["outflow"] > 0, n
         if n > 1:   # particles really crossed between ranks
-            assert runs[n]["summary"]["migration"]["sent"] > 0
+            assert runs[n]["summary"]["migration"]["sent"] > 0, n
             mig = runs[n]["summary"]["migration"]
-            assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n   # per rank (the estimate
+            assert len(mig["wait_seconds"]) == len(mig["seconds"]) == n, n  # per rank (the estimate
             # itself: tests/test_particles.py, on a stub communicator)
         # the kernel's own rate: its seconds are a part of stage II's on every rank
         s = runs[n]["summary"]
-        assert 0 < s["substeps_per_second_per_core_kernel"] < float("inf")
+        assert 0 < s["substeps_per_second_per_core_kernel"] < float("inf"), n
         if n == 1:
-            assert s["substeps_per_second_per_core_kernel"] >= s["substeps_per_second_per_core"]
+            assert s["substeps_per_second_per_core_kernel"] >= s["substeps_per_second_per_core"], n
 
 
 DMPLEX_CHECK = """
