@@ -114,14 +114,14 @@ def check_names(names, case, where="the mesh"):
     """Every [boundary.<name>] of the case is a physical group of the mesh, and every physical
     group has a condition."""
     given = case["boundary"]
-    src = f"{case['source']}: " if case.get("source") else ""     # the case file
+    src = case.get("source", "the case")
     missing = [n for n in given if n not in names]
     if missing:
-        raise RunError(f"{src}boundary {missing} named in the case is not a physical group of "
+        raise RunError(f"{src}: boundary {missing} named in the case is not a physical group of "
                        f"{where}; the mesh has {names}")
     unset = [n for n in names if n not in given]
     if unset:
-        raise RunError(f"{src}mesh boundary {unset} of {where} has no condition in the case; "
+        raise RunError(f"{src}: mesh boundary {unset} of {where} has no condition in the case; "
                        f"add [boundary.{unset[0]}] with velocity or pressure")
 
 
