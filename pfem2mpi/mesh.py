@@ -675,11 +675,16 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
         part = metis_partition(gm.cells, len(gm.points), comm.size,
                                cell_work(gm, case, velocity, counts),
                                tolerance=0.02 if counts is None else RESTART_TOLERANCE)
-        return gm, part, split(gm, comm.size, part)
+        basis = "estimate" if counts is None else "checkpoint"
+        return gm, part, split(gm, comm.size, part), basis
 
-    gm, part, parts = on_root(comm, build) or (None, None, None)
+    gm, part, parts, basis = on_root(comm, build) or (None, None, None, None)
     local = comm.scatter(parts, root=0)
     mesh = geometry(Mesh(comm=comm, **local))
+    # what the partition's weights came from (summary.json load_balance.partition): "estimate"
+    # (cell_work's uniform estimate: a fresh start, 1 rank, checkpoint.rebalance = false) or
+    # "checkpoint" (the checkpoint's particles and flow)
+    mesh.partition_basis = comm.bcast(basis)
     if with_dmplex:
         mesh.dm, mesh.dm_cell = to_dmplex(comm, gm, part, mesh.dim)
         owned, overlap = dmplex_cells(mesh.dm, mesh.dm_cell)

@@ -39,6 +39,15 @@ PATTERNS = {2: np.array([[2 / 3, 1 / 6, 1 / 6], [0.45, 0.40, 0.15], [0.45, 0.15,
                          [0.40, 0.15, 0.30, 0.15], [0.40, 0.15, 0.15, 0.30]])}
 PATTERN = PATTERNS[2]
 
+# numba compiles a helper that another kernel calls with the caller's fastmath unless the
+# helper sets it (numba.core.cpu: flags.inherit_if_not_set("fastmath")), once per signature:
+# whichever kernel compiled it first in a process decided for every later one, and the numba
+# cache kept that (a 3D test that walked a point first gave the streamline kernel a strict
+# walk).  So the helpers shared by the fastmath streamline kernel and the strict ones say what
+# they are: _lam, _interp and _walk strict, as the start-up warm-up's order made them in every
+# run; _clamp and _affine inlined, so with each caller's own flags (fastmath in the streamline
+# kernel, as before; strict in the back-tracking of empty nodes, as it was in 2D).
+
 VEC = -1   # FIELDS width of the (n, d) fields
 # 8-byte positions, velocities and global ids (ids reach step x cells x 12); the local cell in
 # 32 bits, the sub-steps left and of the whole step (whose length is dt / ntot) in 16
@@ -261,7 +270,7 @@ def _dim(a):
 # 2D arithmetic of the unrolled kernels, bit for bit).  Not inline="always": numba's IR inlining
 # of array arguments costs reference counting in the hot loops (2x slower); LLVM inlines them.
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _lam(bary, c, xp, lam, D):
     """lam = barycentric coordinates of the point xp in cell c."""
     for k in range(len(D) + 1):
@@ -271,7 +280,7 @@ def _lam(bary, c, xp, lam, D):
         lam[k] = s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _interp(f, cells, c, lam, out, D):
     """out = P1 interpolation of the nodal field f (n, d) in cell c at coordinates lam."""
     for a in range(len(D)):
@@ -281,7 +290,7 @@ def _interp(f, cells, c, lam, out, D):
         out[a] = s
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _affine(C, c, o, xp, out, D):
     """out = the fields o .. o + d - 1 of the per-cell affine forms C (see cell_forms) at xp."""
     for a in range(len(D)):
@@ -325,7 +334,7 @@ def _argmax(lam, D):
     return k
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _walk(c, xp, bary, nbr, edge_kind, lam, D):
     """Walk from cell c towards the point xp across the face of most negative barycentric
     coordinate; lam gets the coordinates of xp in the cell returned.
@@ -379,7 +388,7 @@ def walk(c, *args):
     return (int(r), int(c), *lam)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _clamp(points, cells, c, lam, xp, D):
     """The point of cell c with coordinates lam clipped to >= 1e-6 and renormalised (a point
     beyond a wall is brought back just inside): lam and xp get its coordinates."""

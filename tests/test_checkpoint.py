@@ -100,6 +100,8 @@ def test_exact_continuation_same_rank_count(reference, base, n, rebalance):
     # (on this case 2189 / 2206 cells against the fresh start's 2245 / 2150: deterministic)
     ha, hb = sa["halo"]["cells_owned"], sb["halo"]["cells_owned"]
     assert (ha == hb) == (n == 1 or not rebalance), (ha, hb)
+    assert sa["load_balance"]["partition"] == "estimate"
+    assert sb["load_balance"]["partition"] == ("estimate" if exact else "checkpoint")
     assert sa["particle_balance"] == sb["particle_balance"]
     assert sb["first_step"] == N and sb["steps"] == 2 * N
 

@@ -786,3 +786,14 @@ def test_keep_mask_moves_runs_in_order(frac):
         assert np.array_equal(getattr(parts, k), want[k]), k
     with pytest.raises(ValueError):
         parts.keep(np.ones(3, dtype=bool))
+
+
+def test_shared_helpers_fix_their_own_fastmath():
+    """numba gives a helper without its own fastmath flag the flag of whichever kernel compiles
+    it first (and caches that): the helpers the fastmath streamline kernel shares with the strict
+    kernels set it (strict), or are inlined into each caller."""
+    for f in (P._lam, P._interp, P._walk):
+        assert f.targetoptions.get("fastmath") is False, f.__name__
+    for f in (P._clamp, P._affine, P._held):
+        assert f.targetoptions.get("inline") == "always", f.__name__
+    assert P._advect.targetoptions.get("fastmath") is True
