@@ -29,6 +29,10 @@ CHOICES = {   # name -> PETSc options of the system, without the prefix
                      "redundant_pc_factor_mat_ordering_type": "nd"},   # the default until 2026-12-18
     "cg_jacobi": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
     "cg_bjacobi": {"ksp_type": "cg", "pc_type": "bjacobi", "ksp_rtol": 1e-10},   # ILU(0) per rank
+    "cg_jacobi_1e8": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-8},
+    "cg_sor": {"ksp_type": "cg", "pc_type": "sor", "ksp_rtol": 1e-10},     # local symmetric SOR
+    "cg_eisenstat": {"ksp_type": "cg", "pc_type": "eisenstat", "ksp_rtol": 1e-10},  # SSOR, Eisenstat's trick
+    "cg_icc": {"ksp_type": "cg", "pc_type": "bjacobi", "sub_pc_type": "icc", "ksp_rtol": 1e-10},
     "cg_boomeramg": {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
                      "ksp_rtol": 1e-10},
     "cg_gamg": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10},
