@@ -191,7 +191,7 @@ def node_graph(cells, n_own, gid):
     return ptr, nbr
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _incidence(cells, n_own):
     """The cells at each owned node, compressed rows."""
     ptr = np.zeros(n_own + 1, np.int64)
@@ -212,7 +212,7 @@ def _incidence(cells, n_own):
     return ptr, inc
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _node_rows(cells, inc_ptr, inc, gid, ptr, nbr, write):
     """Count (write=False: ptr[i + 1] = count) or write (ptr the row starts) the distinct
     neighbours of each owned node, sorted by gid (insertion sort of the row's few entries)."""
@@ -243,7 +243,7 @@ def _node_rows(cells, inc_ptr, inc, gid, ptr, nbr, write):
             ptr[i + 1] = m
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, lift):
     """Compressed rows of the owned dofs, columns in global dof numbers (increasing), in PETSc's
     32-bit indices: the free rows' free columns and the fixed rows' diagonal (lift=False), or
@@ -278,7 +278,7 @@ def _point_pattern(gptr, gnbr, gid, n_own, rbs, cbs, frow, fcol, lift):
     return ptr, idx
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _find(idx, lo, hi, col):
     """Position of col in the increasing idx[lo:hi]; an error if it is not there (the pattern
     and the adding kernels must agree)."""
@@ -295,7 +295,7 @@ def _find(idx, lo, hi, col):
     return lo
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _add_points(cells, emat, n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data, lift, lptr, lidx,
                 ldata):
     """Add the element matrices emat of `cells` into the values of the free rows: the free
@@ -321,7 +321,7 @@ def _add_points(cells, emat, n_own, rbs, cbs, gid, frow, fcol, ptr, idx, data, l
                             ldata[_find(lidx, lptr[r], lptr[r + 1], col)] += e
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _unit_diagonal(n_own, bs, gid, frow, ptr, idx, data):
     """1 on the diagonal of the fixed own rows."""
     for r in range(n_own * bs):
@@ -329,7 +329,7 @@ def _unit_diagonal(n_own, bs, gid, frow, ptr, idx, data):
             data[_find(idx, ptr[r], ptr[r + 1], gid[r // bs] * bs + r % bs)] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol):
     """Compressed block rows of the owned nodes, block columns (global node numbers,
     increasing) on and above the diagonal: the diagonal block and every block with a free row
@@ -362,7 +362,7 @@ def _block_pattern(gptr, gnbr, gid, n_own, bs, frow, fcol):
     return ptr, idx
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _add_blocks(cells, emat, n_own, bs, gid, frow, fcol, ptr, idx, data):
     """Add the element matrices emat of `cells` into the upper blocks (data (blocks, bs, bs)),
     leaving the fixed rows and columns at zero."""
@@ -387,7 +387,7 @@ def _add_blocks(cells, emat, n_own, bs, gid, frow, fcol, ptr, idx, data):
                             data[pos, a, b] += emat[c, vi * bs + a, vj * bs + b]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _unit_diagonal_blocks(n_own, bs, gid, frow, ptr, idx, data):
     """1 on the diagonal of the fixed dofs of the owned nodes' diagonal blocks."""
     for i in range(n_own):

@@ -680,11 +680,12 @@ def load_mesh(comm, case, with_dmplex=True, velocity_from=None, keep_dmplex=Fals
 
     gm, part, parts, basis = on_root(comm, build) or (None, None, None, None)
     local = comm.scatter(parts, root=0)
-    mesh = geometry(Mesh(comm=comm, **local))
     # what the partition's weights came from (summary.json load_balance.partition): "estimate"
     # (cell_work's uniform estimate: a fresh start, 1 rank, checkpoint.rebalance = false) or
     # "checkpoint" (the checkpoint's particles and flow)
-    mesh.partition_basis = comm.bcast(basis)
+    basis = comm.bcast(basis)
+    mesh = geometry(Mesh(comm=comm, **local))
+    mesh.partition_basis = basis
     if with_dmplex:
         mesh.dm, mesh.dm_cell = to_dmplex(comm, gm, part, mesh.dim)
         owned, overlap = dmplex_cells(mesh.dm, mesh.dm_cell)

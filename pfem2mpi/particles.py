@@ -42,11 +42,13 @@ PATTERN = PATTERNS[2]
 # numba compiles a helper that another kernel calls with the caller's fastmath unless the
 # helper sets it (numba.core.cpu: flags.inherit_if_not_set("fastmath")), once per signature:
 # whichever kernel compiled it first in a process decided for every later one, and the numba
-# cache kept that (a 3D test that walked a point first gave the streamline kernel a strict
-# walk).  So the helpers shared by the fastmath streamline kernel and the strict ones say what
-# they are: _lam, _interp and _walk strict, as the start-up warm-up's order made them in every
-# run; _clamp and _affine inlined, so with each caller's own flags (fastmath in the streamline
-# kernel, as before; strict in the back-tracking of empty nodes, as it was in 2D).
+# cache kept that.  So every numba function of the package says which it is (fastmath= or
+# inline="always", which takes the caller's flags; tests/test_particles.py checks every
+# module): the streamline kernels and their own _affine fastmath, everything else strict.
+# Shared with the strict kernels, _lam, _interp, _walk and _clamp are strict: as the start-up
+# warm-up's order made them before 2026-12-22 in 2D, and _lam / _interp in 3D; in 3D the
+# streamline kernel had a fastmath _walk (comparisons only: the same results) and _clamp (a
+# particle brought back inside a wall: now strict, ulps).
 
 VEC = -1   # FIELDS width of the (n, d) fields
 # 8-byte positions, velocities and global ids (ids reach step x cells x 12); the local cell in
@@ -171,14 +173,14 @@ class Particles:
         self.keep(_cell_id_order(self.cell, self.pid, int(self.cell.max()) + 1 if len(self) else 0))
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _gather_column(a, j, order, out):
     """out[i] = a[order[i], j]."""
     for i in range(len(order)):
         out[i] = a[order[i], j]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _cell_id_order(cell, pid, nc):
     """The permutation sorting the particles by cell (0 .. nc - 1), then id: a counting sort over
     the cells (stable), then each cell's few particles by id (insertion sort)."""
@@ -204,7 +206,7 @@ def _cell_id_order(cell, pid, nc):
     return order
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _kept_runs(mask, n):
     """The runs of consecutive True in mask[:n] as (start, length) rows, in order; a run that
     starts at 0 stays where it is and gets start -1 (its length still counts)."""
@@ -229,7 +231,7 @@ def _kept_runs(mask, n):
     return runs
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _move_runs(flat, w, runs):
     """Move the kept runs of rows (width w, flat storage) to the front, in order, in place (no
     scratch copy: numba copies an overlapping slice before assigning it, which for a long run
@@ -290,7 +292,7 @@ def _interp(f, cells, c, lam, out, D):
         out[a] = s
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, fastmath=True)
 def _affine(C, c, o, xp, out, D):
     """out = the fields o .. o + d - 1 of the per-cell affine forms C (see cell_forms) at xp."""
     for a in range(len(D)):
@@ -300,7 +302,7 @@ def _affine(C, c, o, xp, out, D):
         out[a] = s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _cell_forms(F, cells, bary, C, D):
     for c in range(len(cells)):
         for a in range(F.shape[1]):
@@ -324,7 +326,7 @@ def cell_forms(F, cells, bary):
     return C
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _argmax(lam, D):
     """The sub-element: the first k of largest lam[k]."""
     k = 0
@@ -373,7 +375,7 @@ def _walk(c, xp, bary, nbr, edge_kind, lam, D):
     return HIT_WALL, c
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _walk_point(c, xp, bary, nbr, edge_kind, D):
     lam = np.empty(len(D) + 1)
     r, c = _walk(c, xp, bary, nbr, edge_kind, lam, D)
@@ -388,7 +390,7 @@ def walk(c, *args):
     return (int(r), int(c), *lam)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, fastmath=False)
 def _clamp(points, cells, c, lam, xp, D):
     """The point of cell c with coordinates lam clipped to >= 1e-6 and renormalised (a point
     beyond a wall is brought back just inside): lam and xp get its coordinates."""
@@ -401,7 +403,7 @@ def _clamp(points, cells, c, lam, xp, D):
     _interp(points, cells, c, lam, xp, D)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, ntot, v, kick,
               coef, D):
     """Sub-steps per particle from its local Courant number |V| dt / h; with kick (nl, d)
@@ -433,7 +435,7 @@ def _substeps(x, cell, V, dt, courant, max_sub, points, cells, bary, h, nsub, nt
         ntot[p] = n
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _substeps_tri(x, cell, V, dt, courant, max_sub, cells, bary, h, nsub, ntot, v, kick, coef):
     """_substeps unrolled for triangles, with the same operations in the same order (the same
     counts and velocities, bit for bit: tests/test_particles.py)."""
@@ -764,7 +766,7 @@ def _advect_tri(x, v, cell, nsub, ntot, dt, status, VA, V, A_time, points, cells
     return taken, overruns
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _subelement(x, cell, bary, D):
     """Sub-element (0 .. d: the vertex with the largest barycentric coordinate) of each particle."""
     d = len(D)
@@ -779,7 +781,7 @@ def _subelement(x, cell, bary, D):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _inside(x, p, bary, c, xp, lam, tol, D):
     """Whether particle p lies in cell c (barycentric coordinates >= -tol); lam gets them."""
     for a in range(len(D)):
@@ -791,7 +793,7 @@ def _inside(x, p, bary, c, xp, lam, tol, D):
     return lo >= -tol
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _audit(x, cell, bary, n_own_cells, tol, D):
     """Invariants of the particle set after a step: every particle sits in an owned cell and
     inside it (barycentric coordinates >= -tol), and the count per sub-element.  Returns
@@ -813,7 +815,7 @@ def _audit(x, cell, bary, n_own_cells, tol, D):
     return bad, counts
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _interpolate(f, x, cell, cells, bary, out, D):
     """out[p] = P1 interpolation of the nodal field f (nl, d) at particle p."""
     d = len(D)
@@ -829,7 +831,7 @@ def _interpolate(f, x, cell, cells, bary, out, D):
             out[p, a] = fp[a]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _correct(corr, V, alpha, x, cell, cells, bary, v, D):
     """v_p += corr(x_p), then with alpha > 0 v_p = (1 - alpha) v_p + alpha V(x_p)."""
     d = len(D)
@@ -947,7 +949,7 @@ def _seed_block(mesh, c, s, n, step, first_pattern, V, d):
     return p
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _reseed_plan(x, cell, pid, bary, n_own_cells, pmax, tol, D):
     """Counts per owned sub-element (n_own_cells, d + 1), the particles to keep (in every
     sub-element with more than pmax, all but the pmax of smallest id) and the audit of the set:
@@ -1052,7 +1054,7 @@ def initial_particles(mesh, per_sub, V):
     return seed(mesh, need, 0, np.zeros_like(need), V)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _locate_inside(c, xp, points, cells, bary, nbr, edge_kind, lam, D):
     """Locate the point xp from cell c; lam gets its coordinates.  Returns (code, cell): 0 found,
     1 beyond the domain's boundary (xp is then clamped just inside it), 2 beyond this rank's
@@ -1093,7 +1095,7 @@ def new_paths(n, d):
     return {k: np.zeros((n, d) if w == VEC else n, dtype=t) for k, (t, w) in PATH_FIELDS.items()}
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _backtrack_start(nodes, node_cell, V, dt, courant, max_sub, points, cells, bary, node_h,
                      x, cell, u0, left, hs, D):
     """The paths' first state: at the node, in a cell of it, with the velocity there and the
@@ -1119,7 +1121,7 @@ def _backtrack_start(nodes, node_cell, V, dt, courant, max_sub, points, cells, b
         hs[q] = dt / n
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _backtrack_paths(x, cell, g, u0, elapsed, left, hs, status, out, V, A, A_time, dt, points,
                      cells, bary, h_cell, nbr, edge_kind, n_own_cells, D):
     """Semi-Lagrangian value for nodes that no particle reached: follow the streamline of V

@@ -38,7 +38,7 @@ def _offsets(d):
 
 
 # the kernels take the dimension as D = particles.DIM[d] (d = len(D) a compile-time constant)
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _moments(x, f, cell, cells, bary, points, mom, minus, D):
     """Add each particle's weighted moments to the node of its sub-element; the value is f_p,
     or f_p - minus(x_p) if the nodal field minus (nl, d) is not empty."""
@@ -103,7 +103,7 @@ def _adjugate(C, adj, D):
     return C[0, 0] * adj[0, 0] + C[0, 1] * adj[1, 0] + C[0, 2] * adj[2, 0]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=False)
 def _fit(mom, fallback, out, min_det, D):
     """Nodal values from moments (see module docstring); fallback where no particle came."""
     d = len(D)

@@ -788,12 +788,26 @@ def test_keep_mask_moves_runs_in_order(frac):
         parts.keep(np.ones(3, dtype=bool))
 
 
-def test_shared_helpers_fix_their_own_fastmath():
-    """numba gives a helper without its own fastmath flag the flag of whichever kernel compiles
-    it first (and caches that): the helpers the fastmath streamline kernel shares with the strict
-    kernels set it (strict), or are inlined into each caller."""
-    for f in (P._lam, P._interp, P._walk):
-        assert f.targetoptions.get("fastmath") is False, f.__name__
-    for f in (P._clamp, P._affine, P._held):
-        assert f.targetoptions.get("inline") == "always", f.__name__
-    assert P._advect.targetoptions.get("fastmath") is True
+def test_every_numba_function_states_its_fastmath():
+    """numba gives a function without its own fastmath flag the flag of whichever kernel compiles
+    it first (and caches that), so the results of a kernel would depend on what ran before it:
+    every @njit of the package says fastmath= or is inline="always" (the caller's flags); the
+    streamline kernels (and their _affine) and the cell-by-cell operators are the fastmath ones."""
+    import ast
+    import pathlib
+    fast, count = set(), 0
+    for path in sorted(pathlib.Path(P.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            for dec in node.decorator_list:
+                if isinstance(dec, ast.Call) and getattr(dec.func, "id", None) == "njit":
+                    kw = {k.arg: k.value for k in dec.keywords}
+                    assert "fastmath" in kw or getattr(kw.get("inline"), "value", None) == "always", \
+                        f"{path.name}: {node.name}"
+                    count += 1
+                    if getattr(kw.get("fastmath"), "value", False) is True:
+                        fast.add(node.name)
+    assert count == 50
+    assert fast == {"_advect", "_advect_tri", "_affine", "_viscous_tri", "_viscous_tet",
+                    "gradient_apply", "pressure_rhs_apply"}
