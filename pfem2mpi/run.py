@@ -411,7 +411,7 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
                       "wait_seconds": comm.allgather(solver.migrator.wait_seconds)},
         "halo": halo(comm, mesh, solver.migrator, s.step - first_step),
         "load_balance": {   # per rank: owned cells, particles, sub-steps, streamline compute time
-            "partition": getattr(mesh, "partition_basis", "estimate"),   # (mesh.load_mesh)
+            "partition": mesh.partition_basis,      # "estimate" / "checkpoint" (mesh.load_mesh)
             "cells": comm.allgather(mesh.n_own_cells),
             "particles": comm.allgather(len(s.parts)),
             "substeps": comm.allgather(c.substeps - substeps0),   # this run's, not the restored

@@ -791,23 +791,35 @@ def test_keep_mask_moves_runs_in_order(frac):
 def test_every_numba_function_states_its_fastmath():
     """numba gives a function without its own fastmath flag the flag of whichever kernel compiles
     it first (and caches that), so the results of a kernel would depend on what ran before it:
-    every @njit of the package says fastmath= or is inline="always" (the caller's flags); the
-    streamline kernels (and their _affine) and the cell-by-cell operators are the fastmath ones."""
+    every numba function of the package (@njit / @jit, bare or called, also as numba.njit) says
+    fastmath= or is inline="always" (the caller's flags); the streamline kernels (and their
+    _affine) and the cell-by-cell operators are the fastmath ones, and the helpers they share
+    with the strict kernels are strict."""
     import ast
     import pathlib
-    fast, count = set(), 0
+
+    def numba_name(dec):
+        f = dec.func if isinstance(dec, ast.Call) else dec
+        name = f.id if isinstance(f, ast.Name) else (f.attr if isinstance(f, ast.Attribute) else None)
+        return name if name in ("njit", "jit") else None
+
+    flags, modules = {}, set()
     for path in sorted(pathlib.Path(P.__file__).parent.glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if not isinstance(node, ast.FunctionDef):
                 continue
             for dec in node.decorator_list:
-                if isinstance(dec, ast.Call) and getattr(dec.func, "id", None) == "njit":
-                    kw = {k.arg: k.value for k in dec.keywords}
-                    assert "fastmath" in kw or getattr(kw.get("inline"), "value", None) == "always", \
-                        f"{path.name}: {node.name}"
-                    count += 1
-                    if getattr(kw.get("fastmath"), "value", False) is True:
-                        fast.add(node.name)
-    assert count == 50
-    assert fast == {"_advect", "_advect_tri", "_affine", "_viscous_tri", "_viscous_tet",
-                    "gradient_apply", "pressure_rhs_apply"}
+                if numba_name(dec) is None:
+                    continue
+                where = f"{path.name}: {node.name}"
+                assert isinstance(dec, ast.Call), f"{where}: a bare @{numba_name(dec)}"
+                kw = {k.arg: getattr(k.value, "value", None) for k in dec.keywords}
+                assert "fastmath" in kw or kw.get("inline") == "always", where
+                flags[node.name] = kw.get("fastmath", "inline")
+                modules.add(path.name)
+    assert {"particles.py", "cellops.py", "fem.py", "projection.py"} <= modules
+    assert {k for k, v in flags.items() if v is True} == {
+        "_advect", "_advect_tri", "_affine", "_viscous_tri", "_viscous_tet", "gradient_apply",
+        "pressure_rhs_apply"}
+    for shared in ("_lam", "_interp", "_walk", "_clamp"):      # also called by strict kernels
+        assert flags[shared] is False, shared
