@@ -15,6 +15,13 @@ from conftest import mpirun
 
 BOUND = 60.0
 
+# Where every rank ends by its own exit status (the errors found on every rank or shared by
+# all), Open MPI's mpirun still runs its kill sequence once a process exits non-zero: SIGTERM,
+# a 1 s sleep, SIGKILL, another 1 s (odls_base_sigkill_timeout), about 2 s a launch with no
+# process left to kill.  Those tests run with the timeout at 0; the tests where one rank fails
+# alone and mpirun's SIGTERM ends the others keep the default.
+OWN_EXIT = {"OMPI_MCA_odls_base_sigkill_timeout": "0"}
+
 FLUID_TIME = """
 [fluid]
 density = 1.0
@@ -199,7 +206,7 @@ ONE_RANK = {"non-finite end", "huge density", "zero reference", "velocity and pr
 def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
     case, extra, message = prepare(tmp_path, what)
     t0 = time.perf_counter()
-    r = mpirun(n, [str(case)] + extra + ["--steps", "2", "--quiet"], timeout=3 * BOUND)
+    r = mpirun(n, [str(case)] + extra + ["--steps", "2", "--quiet"], timeout=3 * BOUND, env=OWN_EXIT)
     elapsed = time.perf_counter() - t0
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert message in r.stderr, r.stderr[-2000:]
@@ -214,14 +221,14 @@ def test_bad_input_ends_with_a_clear_message(tmp_path, what, n):
 @pytest.mark.parametrize("what", ["inverted element", "zero dt", "boundary not in mesh", ".geo script"])
 def test_check_command_reports_the_same_problems(tmp_path, what):
     case, extra, message = prepare(tmp_path, what)
-    r = mpirun(1, ["check", str(case)], timeout=3 * BOUND)
+    r = mpirun(1, ["check", str(case)], timeout=3 * BOUND, env=OWN_EXIT)
     assert r.returncode == 2 and message in r.stderr, r.stderr[-2000:]
 
 
 def test_negative_steps_refused(tmp_path):
     (tmp_path / "case.toml").write_text(CAVITY)
     r = mpirun(1, [str(tmp_path / "case.toml"), "--out", str(tmp_path / "out"), "--steps", "-1"],
-               timeout=3 * BOUND)
+               timeout=3 * BOUND, env=OWN_EXIT)
     assert r.returncode == 2 and "argument --steps: -1: expected a number of steps >= 0" in r.stderr
     assert not (tmp_path / "out").exists()
 
@@ -332,7 +339,7 @@ def test_huge_dt_blows_up_cleanly_with_last_good_checkpoint(tmp_path, n):
     out = tmp_path / "run"
     t0 = time.perf_counter()
     r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.3", "--steps", "20"],
-               timeout=3 * BOUND)
+               timeout=3 * BOUND, env=OWN_EXIT)
     assert time.perf_counter() - t0 < BOUND
     assert r.returncode == 2
     assert "stopped at step 1, t = 0.3: max CFL" in r.stderr and "exceeds time.max_cfl = 40" in r.stderr
@@ -356,7 +363,7 @@ def test_boundary_value_not_finite_mid_run_saves_the_last_good_step(tmp_path, n)
         edit(CAVITY, "velocity = [1.0, 0.0]", "velocity = ['1 + 0 * sqrt(0.05 - t)', 0]"))
     out = tmp_path / "run"
     r = mpirun(n, [str(tmp_path / "case.toml"), "--out", str(out), "--steps", "5", "--quiet"],
-               timeout=3 * BOUND)
+               timeout=3 * BOUND, env=OWN_EXIT)
     assert r.returncode == 2, r.stderr[-2000:]
     assert ("stopped at step 3, t = 0.06: " in r.stderr
             and "boundary.lid.velocity[0] = '1 + 0 * sqrt(0.05 - t)' is not finite at (x, y) = ("
@@ -381,7 +388,7 @@ def test_without_last_good_copy_a_failed_step_leaves_no_checkpoint(tmp_path, n):
     out = tmp_path / "run"
     r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "20",
                          "--set", "checkpoint.last_good=false"],
-               env={"PFEM2MPI_TEST_HOOK": f"nan:3:{n - 1}"}, timeout=3 * BOUND)
+               env={"PFEM2MPI_TEST_HOOK": f"nan:3:{n - 1}", **OWN_EXIT}, timeout=3 * BOUND)
     assert r.returncode == 2
     assert "stopped at step 3, t = 0.03: velocity or pressure is not finite" in r.stderr
     assert "last good step" not in r.stderr
@@ -395,7 +402,7 @@ def test_without_last_good_copy_a_failed_step_leaves_no_checkpoint(tmp_path, n):
 def test_nan_stops_with_location_and_checkpoint_of_the_step_before(tmp_path, n):
     out = tmp_path / "run"
     r = mpirun(n, DFG + ["--out", str(out), "--set", "time.dt=0.01", "--steps", "20"],
-               env={"PFEM2MPI_TEST_HOOK": f"nan:3:{n - 1}"}, timeout=3 * BOUND)
+               env={"PFEM2MPI_TEST_HOOK": f"nan:3:{n - 1}", **OWN_EXIT}, timeout=3 * BOUND)
     assert r.returncode == 2
     assert "stopped at step 3, t = 0.03: velocity or pressure is not finite (NaN/Inf) at mesh node" in r.stderr
     assert "last good step 2" in r.stderr
