@@ -75,6 +75,9 @@ SCHEMA = {
                                             # "extrapolated" (the material acceleration where
                                             # the flow crosses, from the interior; see
                                             # boundary_accel.py) or "time_derivative" (dV_D/dt)
+        "factorise": (str, "auto"),  # the two constant systems: "auto" (factorised once where
+                                     # that pays, measured: fem.DIRECT_MAX_ROWS) or "never" (CG
+                                     # with a preconditioner built once: the least memory)
         "petsc_options": (dict, {}),
     },
     "initial": {
@@ -220,6 +223,7 @@ CHOICES = {
     ("solver", "boundary_acceleration"): ("extrapolated", "time_derivative"),
     ("solver", "viscous_time"): ("centred", "first_order"),
     ("solver", "viscous"): ("with_pressure", "path", "mesh"),
+    ("solver", "factorise"): ("auto", "never"),
     ("solver", "pressure_gradient"): ("trapezoidal", "path", "blend"),
 }
 # (section, key) -> (low, high, low_open, high_open, what the message says); None: unbounded

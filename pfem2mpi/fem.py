@@ -449,12 +449,13 @@ ITERATIVE = {"vel_": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
              "p_": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10}}
 
 
-def default_iterative(prefix, dim, rows):
-    """Whether constant_solver gives the system of `rows` global rows the ITERATIVE choice: above
-    DIRECT_MAX_ROWS[prefix][dim] rows and no -<prefix> solver option (or solver.petsc_options
-    entry) chosen."""
+def default_iterative(prefix, dim, rows, factorise="auto"):
+    """Whether constant_solver gives the system of `rows` global rows the ITERATIVE choice: no
+    -<prefix> solver option (or solver.petsc_options entry) chosen, and above
+    DIRECT_MAX_ROWS[prefix][dim] rows (solver.factorise = "auto") or at any size ("never": the
+    least memory, no factor)."""
     opts = PETSc.Options()
-    limit = DIRECT_MAX_ROWS[prefix][dim]
+    limit = 0 if factorise == "never" else DIRECT_MAX_ROWS[prefix][dim]
     chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
     return not chosen and limit is not None and rows > limit
 
@@ -474,13 +475,13 @@ def from_options(ksp, prefix):
                        f"-{prefix}... options and solver.petsc_options") from None
 
 
-def constant_solver(comm, A, prefix, dim):
-    """The solver of a constant system: direct_solver up to DIRECT_MAX_ROWS[prefix][dim] rows, else
-    the ITERATIVE choice (the mass-dominated viscous system: CG + Jacobi; the pressure: CG with
-    PETSc's smoothed-aggregation GAMG), set up once.  Options given with -<prefix>... or solver.petsc_options
-    always win."""
+def constant_solver(comm, A, prefix, dim, factorise="auto"):
+    """The solver of a constant system: direct_solver up to DIRECT_MAX_ROWS[prefix][dim] rows
+    (factorise = "auto"; "never": no size), else the ITERATIVE choice (the mass-dominated viscous
+    system: CG + Jacobi; the pressure: CG with PETSc's smoothed-aggregation GAMG), set up once.
+    Options given with -<prefix>... or solver.petsc_options always win."""
     opts = PETSc.Options()
-    if not default_iterative(prefix, dim, A.getSize()[0]):
+    if not default_iterative(prefix, dim, A.getSize()[0], factorise):
         return direct_solver(comm, A, prefix)
     added = [prefix + k for k in ITERATIVE[prefix] if not opts.hasName(prefix + k)]
     for k in added:

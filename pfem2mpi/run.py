@@ -423,6 +423,7 @@ def summarise(comm, case, mesh, solver, s, history, dp_hist, cfl, times, first_s
         "peak_rss_mb": comm.allgather(peak_rss_mb()),
         # the constant systems: set-up seconds (max over ranks) and this run's iterations per
         # solve (1 for a factorisation)
+        "solvers": solver.ops.kinds(),      # solver.factorise, fem.DIRECT_MAX_ROWS, petsc_options
         "solver_setup_seconds": comm.allreduce(c.setup_seconds, op=MPI.MAX),
         "solver_iterations": {k: v / max(c.solves, 1) for k, v in c.iterations.items()},
         # resident memory each system's solver added at set-up (LU factor or preconditioner), MB per rank

@@ -144,6 +144,13 @@ class Operators:
     ml: np.ndarray        # lumped mass of the owned nodes
     solver_mb: dict       # resident MB added by setting up ksp_v ("vel_") and ksp_p ("p_")
 
+    def kinds(self):
+        """The solvers the run has (summary.json `solvers`): per system ("vel_", "p_") the KSP,
+        the preconditioner and the stored matrix's type (the same on every rank)."""
+        return {p: {"ksp": k.getType(), "pc": k.getPC().getType(),
+                    "matrix": k.getOperators()[0].getType()}
+                for p, k in (("vel_", self.ksp_v), ("p_", self.ksp_p))}
+
     def destroy(self):
         """Free the solvers and matrices at the end of a run, in order, while MPI is up, rather
         than in PETSc's clean-up at Python's exit.  (It does not cure the heap corruption of
@@ -198,16 +205,17 @@ def build_operators(mesh, bc, case, dt):
     vfix = bc.vel_dof_mask(len(mesh.points), d)
     # no M and no lift: Solver.viscous.  CG + Jacobi (3D) needs only products and the diagonal:
     # the upper d x d blocks (SBAIJ)
+    factorise = case["solver"]["factorise"]
     A_v = fem.assemble(mesh, vel, d, d, vfix, vfix,
-                       symmetric=fem.default_iterative("vel_", d, mesh.n_nodes * d))
+                       symmetric=fem.default_iterative("vel_", d, mesh.n_nodes * d, factorise))
     pfix = bc.p_mask(len(mesh.points))
     A, p_lift = fem.assemble(mesh, pres, 1, 1, pfix, pfix, lift=True)
     mem = {}                          # resident MB each solver's set-up added (factor, AMG)
     m0 = rss_mb()
-    ksp_v = fem.constant_solver(comm, A_v, "vel_", d)
+    ksp_v = fem.constant_solver(comm, A_v, "vel_", d, factorise)
     mem["vel_"] = rss_mb() - m0
     m0 = rss_mb()
-    ksp_p = fem.constant_solver(comm, A, "p_", d)
+    ksp_p = fem.constant_solver(comm, A, "p_", d, factorise)
     mem["p_"] = rss_mb() - m0
     release_freed_memory()            # the factorisation's work
     ml = np.zeros(len(mesh.points))

@@ -188,3 +188,45 @@ def test_final_fields_in_hdf5_and_mesh_file_from_the_command_line(tmp_path, n):
     with h5py.File(d / "fields.h5") as h:
         assert sorted(k for k in h if k.startswith("step_")) == ["step_00000003"]
     assert not (d / "fields.npz").exists()
+
+
+@pytest.mark.mpi
+def test_factorise_never_solves_both_systems_by_cg_and_agrees_with_the_factors(tmp_path):
+    """solver.factorise = "never" (the least memory): in 2D the viscous system by CG + Jacobi on
+    its upper 2 x 2 blocks (SBAIJ), the pressure by CG + GAMG, both to rtol 1e-10, on 1 and 2
+    ranks; the forces of 10 steps agree with the factorised run's to the solvers' tolerance
+    (GAMG's aggregates depend on the partition: not to round-off)."""
+    case = os.path.join(ROOT, "cases", "dfg_2d2.toml")
+    args = COARSE[:6] + ["--steps", "10", "--quiet", "--set", "time.dt=0.01"]
+    env = {"PFEM2MPI_CACHE": str(tmp_path / "cache")}
+    runs = {}
+    for name, n, extra in (("direct", 1, []), ("never1", 1, ["--set", "solver.factorise='never'"]),
+                           ("never2", 2, ["--set", "solver.factorise='never'"])):
+        r = mpirun(n, [case, "--out", str(tmp_path / name)] + args + extra, env=env)
+        assert r.returncode == 0, r.stderr[-3000:]
+        runs[name] = (json.loads((tmp_path / name / "summary.json").read_text()),
+                      read_forces(tmp_path / name / "forces_cylinder.csv"))
+    s = runs["direct"][0]
+    assert s["solvers"] == {"vel_": {"ksp": "preonly", "pc": "cholesky", "matrix": "seqaij"},
+                            "p_": {"ksp": "preonly", "pc": "cholesky", "matrix": "seqaij"}}
+    assert s["solver_iterations"] == {"vel_": 1.0, "p_": 1.0}
+    for name, mat in (("never1", "seqsbaij"), ("never2", "mpisbaij")):
+        s = runs[name][0]
+        assert s["solvers"]["vel_"] == {"ksp": "cg", "pc": "jacobi", "matrix": mat}, name
+        assert s["solvers"]["p_"]["ksp"] == "cg" and s["solvers"]["p_"]["pc"] == "gamg", name
+        assert 3 <= s["solver_iterations"]["vel_"] <= 60 and 3 <= s["solver_iterations"]["p_"] <= 60
+    # the viscous system's upper blocks: on one rank the stored matrices (with the pressure
+    # system and its lift, both AIJ) take less than 0.6 of the factorised run's (0.48 measured
+    # on the 260k-node mesh)
+    held = [runs[k][0]["memory"]["held_mb"]["matrices"][0] for k in ("never1", "direct")]
+    assert held[0] < 0.6 * held[1], held
+    # the force's error relative to its size (the drag's, up to 21 at the impulsive start; c_L
+    # is at most 0.05 in these steps): measured at most 1.1e-8 in c_D and 5.4e-9 in c_L
+    ref = runs["direct"][1]
+    scale = np.abs(ref["cd"]).max()
+    for name in ("never1", "never2"):
+        f = runs[name][1]
+        for k in ("cd", "cl"):
+            a, b = np.array(ref[k]), np.array(f[k])
+            assert len(a) == len(b) == 10
+            assert np.abs(a - b).max() <= 1e-8 * scale, (name, k)
