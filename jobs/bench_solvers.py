@@ -36,6 +36,11 @@ CHOICES = {   # name -> PETSc options of the system, without the prefix
     "cg_boomeramg": {"ksp_type": "cg", "pc_type": "hypre", "pc_hypre_type": "boomeramg",
                      "ksp_rtol": 1e-10},
     "cg_gamg": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10},
+    # GAMG variants: plain aggregation (no smoothed prolongator: cheaper levels, more
+    # iterations); a drop threshold (sparser coarse levels); SOR smoothing on the levels
+    "cg_gamg_agg0": {"ksp_type": "cg", "pc_type": "gamg", "pc_gamg_agg_nsmooths": 0, "ksp_rtol": 1e-10},
+    "cg_gamg_thr": {"ksp_type": "cg", "pc_type": "gamg", "pc_gamg_threshold": 0.05, "ksp_rtol": 1e-10},
+    "cg_gamg_sor": {"ksp_type": "cg", "pc_type": "gamg", "mg_levels_pc_type": "sor", "ksp_rtol": 1e-10},
 }
 STAGE = {"p_": "V_pressure", "vel_": "IV_viscous"}
 

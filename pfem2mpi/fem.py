@@ -449,6 +449,35 @@ ITERATIVE = {"vel_": {"ksp_type": "cg", "pc_type": "jacobi", "ksp_rtol": 1e-10},
              "p_": {"ksp_type": "cg", "pc_type": "gamg", "ksp_rtol": 1e-10}}
 
 
+def apply_options(options):
+    """The case's solver.petsc_options into PETSc's options database, the command line's
+    options (already there) winning."""
+    opts = PETSc.Options()
+    for k, v in options.items():
+        if not opts.hasName(k.lstrip("-")):
+            opts.setValue(k.lstrip("-"), v)
+
+
+SOLVER_KEYS = ("ksp_type", "pc_type", "pc_factor_mat_solver_type")
+
+
+def describe_solver(prefix, dim, rows, ranks, factorise="auto"):
+    """The solver constant_solver gives a system of `rows` global rows on `ranks` ranks, in
+    words (`pfem2mpi check`; the options database as the run has it: apply_options)."""
+    opts = PETSc.Options()
+    given = [f"-{prefix}{k} {opts.getString(prefix + k)}" for k in SOLVER_KEYS
+             if opts.hasName(prefix + k)]
+    if given:
+        return "as the PETSc options give it (" + ", ".join(given) + ")"
+    if default_iterative(prefix, dim, rows, factorise):
+        it = ITERATIVE[prefix]
+        return (f"CG + {it['pc_type'].upper()} (rtol {it['ksp_rtol']:g}), the preconditioner built "
+                "once" + (", the upper d x d blocks stored" if prefix == "vel_" else ""))
+    if ranks > 1 and rows <= REDUNDANT_MAX_ROWS:
+        return "Cholesky, factorised once, the whole factor on every rank"
+    return "Cholesky (MUMPS), factorised once" + (", distributed over the ranks" if ranks > 1 else "")
+
+
 def default_iterative(prefix, dim, rows, factorise="auto"):
     """Whether constant_solver gives the system of `rows` global rows the ITERATIVE choice: no
     -<prefix> solver option (or solver.petsc_options entry) chosen, and above
@@ -456,7 +485,7 @@ def default_iterative(prefix, dim, rows, factorise="auto"):
     least memory, no factor)."""
     opts = PETSc.Options()
     limit = 0 if factorise == "never" else DIRECT_MAX_ROWS[prefix][dim]
-    chosen = any(opts.hasName(prefix + k) for k in ("ksp_type", "pc_type", "pc_factor_mat_solver_type"))
+    chosen = any(opts.hasName(prefix + k) for k in SOLVER_KEYS)
     return not chosen and limit is not None and rows > limit
 
 

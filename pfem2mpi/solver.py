@@ -198,10 +198,7 @@ def build_operators(mesh, bc, case, dt):
 
     K, G, P_rhs = cellops.viscous(mesh, mu), cellops.gradient(mesh), cellops.pressure_rhs(mesh, tau, rho)
 
-    opts = PETSc.Options()
-    for k, v in case["solver"]["petsc_options"].items():
-        if not opts.hasName(k.lstrip("-")):      # the command line wins over the case file
-            opts.setValue(k.lstrip("-"), v)
+    fem.apply_options(case["solver"]["petsc_options"])    # the command line wins
     vfix = bc.vel_dof_mask(len(mesh.points), d)
     # no M and no lift: Solver.viscous.  CG + Jacobi (3D) needs only products and the diagonal:
     # the upper d x d blocks (SBAIJ)

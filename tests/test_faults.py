@@ -308,11 +308,26 @@ def test_check_command_describes_the_run(tmp_path, n):
     assert 0.0 < cfl < 10.0
     assert f"particles: {3 * cells * 2} at the start" in out
     assert "partition for 3 ranks" in out
+    # the constant systems' solvers for 3 ranks (below fem.REDUNDANT_MAX_ROWS rows in 2D)
+    assert (f"constant systems (solver.factorise = 'auto'): viscous, {2 * nodes} rows: Cholesky, "
+            f"factorised once, the whole factor on every rank; pressure, {nodes} rows: "
+            "Cholesky, factorised once, the whole factor on every rank") in out, out
     imb = [float(x) for x in __import__("re").search(
         r"of cells ([\d.]+) and of sub-steps ([\d.]+)", out).groups()]
     assert max(imb) < 1.05 and min(imb) >= 1.0
     assert not (tmp_path / "results").exists()               # nothing was run
     assert "warning: solver.pressure_gradient = 'path'" not in out   # max CFL < 5, default scheme
+
+
+def test_check_command_names_the_solvers_of_factorise_never_and_given_options(tmp_path):
+    (tmp_path / "case.toml").write_text(CAVITY)
+    r = mpirun(1, ["check", str(tmp_path / "case.toml"), "--set", "solver.factorise='never'",
+                   "--set", 'solver.petsc_options={p_ksp_type = "gmres", p_pc_type = "sor"}'],
+               timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert ("rows: CG + JACOBI (rtol 1e-10), the preconditioner built once, the upper d x d "
+            "blocks stored; pressure, ") in r.stdout, r.stdout
+    assert "rows: as the PETSc options give it (-p_ksp_type gmres, -p_pc_type sor)" in r.stdout
 
 
 def test_check_command_warns_of_the_path_scheme_at_large_cfl(tmp_path):
