@@ -6,7 +6,8 @@ so numba's and PETSc's own allocations count too (tracemalloc sees numpy's only)
     mpirun -n 2 python jobs/stage_memory.py CASE.toml [--steps 21] [--set section.key=value ...]
 
 Prints, per stage, the largest rise over the steps and the absolute peak, for every rank.
-Set-up (build_operators) is measured the same way.  Linux only."""
+Set-up (build_operators) and a checkpoint of the last state are measured the same way.  Linux
+only."""
 import argparse
 import os
 import sys
@@ -70,6 +71,14 @@ def main():
     P.Particles.sort = measured(rec, "sort", P.Particles.sort)
     for _ in range(a.steps):
         solver.step(s)
+    # and a checkpoint of the last state (written to a temporary folder, then removed)
+    import shutil
+    import tempfile
+    from pfem2mpi import checkpoint as CK
+    tmp = comm.bcast(tempfile.mkdtemp(prefix="stage_memory_") if comm.rank == 0 else None)
+    measured(rec, "checkpoint write", CK.write)(comm, tmp, mesh, solver, s, case, {}, 1)
+    if comm.rank == 0:
+        shutil.rmtree(tmp)
     solver.ops.destroy()
     every = comm.gather(rec)
     if comm.rank == 0:

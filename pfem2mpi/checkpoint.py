@@ -29,7 +29,7 @@ import numpy as np
 from . import h5
 from . import particles as P
 from .config import REQUIRED, SCHEMA, CaseError, to_toml
-from .parallel import block, block_rank, check_all, exchange, fetch, on_root, records
+from .parallel import Route, block, block_rank, check_all, exchange, fetch, on_root, records
 
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
 # the nodal datasets and the fields of write's node records they hold
@@ -93,13 +93,22 @@ def belongs_to(path, out_dir):
 
 
 # ----------------------------------------------------------------------------- writing
+def permute(a, order):
+    """a[:] = a[order] in place (rows), a column at a time: one column of scratch, not a copy."""
+    cols = a.reshape(len(a), -1)
+    tmp = np.empty(len(a), dtype=a.dtype)
+    for j in range(cols.shape[1]):
+        np.take(cols[:, j], order, out=tmp, mode="clip")     # (mode "raise" buffers out)
+        cols[:, j] = tmp
+    return a
+
+
 def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
-    """Write the checkpoint of state s (collective; sorts s.parts); returns (path, seconds).  logs: rank 0's
-    {boundary: ForceLog} and StepLog (as "steps"), whose rows go in /history.  hook(stage) is a
-    test hook called between the parts of the write."""
+    """Write the checkpoint of state s (collective); returns (path, seconds).  s.parts ends
+    sorted by cell and id, the order a restarted run gives its particles, so that both runs go
+    on with the same sums.  logs: rank 0's {boundary: ForceLog} and StepLog (as "steps"), whose
+    rows go in /history.  hook(stage) is a test hook called between the parts of the write."""
     t0 = time.perf_counter()
-    # the order a restarted run gives its particles, so that both runs go on with the same sums
-    s.parts.sort()
     N, Nc = mesh.n_nodes, mesh.n_cells
     n = mesh.n_own_nodes
     final = os.path.join(directory(out_dir), f"ckpt_{s.step:08d}.h5")
@@ -120,11 +129,22 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     check_all(comm, np.array_equal(nodes["mid"], np.arange(lo, hi)),
               f"checkpoint: rank {comm.rank} did not receive its block of nodes")
 
+    # the particles go to the rank of their cell's block, in the file's order (by cell, then
+    # id), one field at a time and without a copy of the particle set: grouped by destination
+    # in place, sent from their own arrays, put in the file's order in place, then sorted back
+    # (below) to the order a restarted run gives them.  (Records of all fields and their copies
+    # stood 200 MB a rank above the step's peak on the 260k-node 2D mesh, 180 MB in 3D.)
     pt = s.parts
-    prt = records(cell=mesh.cell_gid[pt.cell], pid=pt.pid, x=pt.x, v=pt.v)
-    prt = exchange(comm, block_rank(prt["cell"], Nc, comm.size), prt)
-    prt = prt[np.lexsort((prt["pid"], prt["cell"]))]
-    plo = comm.exscan(len(prt)) or 0
+    dest = block_rank(mesh.cell_gid[pt.cell], Nc, comm.size)
+    pt.keep(np.argsort(dest, kind="stable"))
+    route = Route(comm, np.sort(dest), grouped=True)
+    del dest
+
+    def field(k):            # field k of this rank's block of the file, as received
+        return route.send(mesh.cell_gid[pt.cell] if k == "cell" else getattr(pt, k))
+    order = np.lexsort((field("pid"), field("cell")))
+    order = order.astype(np.int32) if len(order) < 2 ** 31 else order
+    plo = comm.exscan(len(order)) or 0
 
     w = h5.Writer(comm, tmp)
     try:
@@ -145,8 +165,10 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
         if hook:
             hook("nodes")
         for k in P.CHECKPOINT_FIELDS:
-            w.block(f"particles/{k}", plo, prt[k])
-            sums[f"particles/{k}"] = h5.checksum(comm, prt[k], plo)
+            rows = permute(field(k), order)
+            w.block(f"particles/{k}", plo, rows)
+            sums[f"particles/{k}"] = h5.checksum(comm, rows, plo)
+            del rows
         w.attrs("checksums", **{k: np.uint64(v) for k, v in sums.items()})
         names = comm.bcast(sorted(logs) if comm.rank == 0 else None, root=0)
         for name in names:
@@ -156,6 +178,7 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
             w.root(f"history/{name}", rows)
     finally:
         w.close()
+        pt.sort()
     if comm.rank == 0:
         fd = os.open(tmp, os.O_RDONLY)
         os.fsync(fd)
@@ -277,7 +300,7 @@ def read(comm, path, mesh, solver, attrs):
                                 blocks["nodes/velocity_prev"], blocks["nodes/acceleration_prev"]]
                                + ([blocks["nodes/pressure_gradient_prev"]] if has_pi_prev else []),
                                axis=1)
-    prt = records(**{k: blocks[f"particles/{k}"] for k in ("cell", "pid", "x", "v")})
+    prt = {k: blocks.pop(f"particles/{k}") for k in P.CHECKPOINT_FIELDS}
     del blocks
 
     vals = fetch(comm, mesh.node_mid[:n], lo, blockvals)
@@ -302,21 +325,27 @@ def read(comm, path, mesh, solver, attrs):
         prev.update()
         Pi_prev = prev.a.copy()
 
-    # particles: to the directory rank of their cell's block, then to the cell's owner
+    # particles: each straight to the rank that owns its cell, one field at a time (records of
+    # all the fields and their copies stood 120 MB a rank above a fresh run's peak on DFG 3D-1Z):
+    # the owners of the distinct cells of this rank's block of the file are looked up in the
+    # cells' directory (the rank of each cell's block)
     nco = mesh.n_own_cells
     mine = records(cell=mesh.cell_gid[:nco], rank=np.full(nco, comm.rank, dtype=np.int64))
     mine = exchange(comm, block_rank(mine["cell"], Nc, comm.size), mine)
     clo, chi = block(Nc, comm.size, comm.rank)
     owner = np.full(chi - clo, -1, dtype=np.int64)
     owner[mine["cell"] - clo] = mine["rank"]
-    prt = exchange(comm, block_rank(prt["cell"], Nc, comm.size), prt)
-    ok = bool(((prt["cell"] >= clo) & (prt["cell"] < chi)).all()) and bool((owner >= 0).all())
-    check_all(comm, ok, f"checkpoint {path!r}: particle cells do not match the mesh")
-    prt = exchange(comm, owner[prt["cell"] - clo], prt)
+    check_all(comm, bool((owner >= 0).all()), f"checkpoint {path!r}: particle cells do not match the mesh")
+    cells, at = np.unique(prt["cell"], return_inverse=True)
+    route = Route(comm, fetch(comm, cells, clo, owner)[at])
+    del cells, at
+    got = {k: route.send(prt.pop(k)) for k in P.CHECKPOINT_FIELDS}
     gids = mesh.cell_gid[:nco]
     order = np.argsort(gids)
-    local = order[np.searchsorted(gids[order], prt["cell"])]
-    parts = P.Particles(len(prt), x=prt["x"], v=prt["v"], pid=prt["pid"], cell=local)
+    parts = P.Particles(len(got["pid"]), dim=mesh.dim)
+    parts.cell[:] = order[np.searchsorted(gids[order], got.pop("cell"))]
+    for k in ("x", "v", "pid"):
+        getattr(parts, k)[:] = got.pop(k)
     parts.sort()
     total = comm.allreduce(len(parts))
     check_all(comm, total == Np, f"checkpoint {path!r}: {Np} particles stored but {total} placed")

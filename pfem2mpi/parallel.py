@@ -130,21 +130,36 @@ def records(**arrays):
     return out
 
 
+class Route:
+    """Rows to send to the ranks dest[i] (collective), worked out once for several arrays of the
+    same rows: the stable sending order and the counts to and from every rank.  grouped=True:
+    dest is non-decreasing (the rows already grouped by destination), so the rows are sent
+    from the arrays themselves, not from a reordered copy.  send(data) moves one array's rows."""
+
+    def __init__(self, comm, dest, grouped=False):
+        self.comm = comm
+        self.order = None if grouped else np.argsort(dest, kind="stable")
+        self.scount = np.bincount(dest, minlength=comm.size).astype(np.int64)
+        self.rcount = np.array(comm.alltoall(self.scount.tolist()), dtype=np.int64)
+
+    def send(self, data):
+        """The rows of data (a structured array of records, or any array) this rank receives,
+        grouped by source rank in rank order, each group in its sender's order."""
+        send = np.ascontiguousarray(data if self.order is None else data[self.order])
+        recv = np.empty((int(self.rcount.sum()),) + data.shape[1:], dtype=data.dtype)
+        isz = data.dtype.itemsize * int(np.prod(data.shape[1:], dtype=np.int64))
+        sb, rb = self.scount * isz, self.rcount * isz
+        sdisp = np.concatenate([[0], np.cumsum(sb)[:-1]])
+        rdisp = np.concatenate([[0], np.cumsum(rb)[:-1]])
+        self.comm.Alltoallv([send.reshape(-1).view(np.uint8), (sb.tolist(), sdisp.tolist()), MPI.BYTE],
+                            [recv.reshape(-1).view(np.uint8), (rb.tolist(), rdisp.tolist()), MPI.BYTE])
+        return recv
+
+
 def exchange(comm, dest, data):
-    """Send record data[i] (a structured array) to rank dest[i]; returns the records this rank
-    receives, grouped by source rank in rank order, each group in its sender's order."""
-    order = np.argsort(dest, kind="stable")
-    send = np.ascontiguousarray(data[order])
-    scount = np.bincount(dest, minlength=comm.size).astype(np.int64)
-    rcount = np.array(comm.alltoall(scount.tolist()), dtype=np.int64)
-    recv = np.empty(int(rcount.sum()), dtype=data.dtype)
-    isz = data.dtype.itemsize
-    sb, rb = scount * isz, rcount * isz
-    sdisp = np.concatenate([[0], np.cumsum(sb)[:-1]])
-    rdisp = np.concatenate([[0], np.cumsum(rb)[:-1]])
-    comm.Alltoallv([send.view(np.uint8), (sb.tolist(), sdisp.tolist()), MPI.BYTE],
-                   [recv.view(np.uint8), (rb.tolist(), rdisp.tolist()), MPI.BYTE])
-    return recv
+    """Send record data[i] to rank dest[i] (collective); returns the records this rank receives
+    (Route.send's order)."""
+    return Route(comm, dest).send(data)
 
 
 def fetch(comm, ids, lo, values):

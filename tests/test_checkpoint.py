@@ -432,3 +432,28 @@ def test_a_restart_may_change_boundary_values_not_boundary_kinds():
         "boundary.lid.pressure: '(absent)' in the checkpoint, 0.0 now",
         f"boundary.lid.velocity: {old['boundary']['lid']['velocity']!r} in the checkpoint, "
         "'(absent)' now"]
+
+
+def test_permute_puts_rows_in_order_in_place():
+    from pfem2mpi.checkpoint import permute
+    a = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0]])
+    assert permute(a, np.array([2, 0, 1], dtype=np.int32)) is a
+    assert a.tolist() == [[3.0, 30.0], [1.0, 10.0], [2.0, 20.0]]
+    b = np.array([5, 6, 7, 8])
+    permute(b, np.array([3, 1, 2, 0]))
+    assert b.tolist() == [8, 6, 7, 5]
+
+
+def test_route_sends_rows_of_records_and_of_plain_arrays():
+    """parallel.Route on one rank: every row stays, in the stable order of its destination
+    (here all 0: the rows' own order); grouped=True sends from the array itself."""
+    from mpi4py import MPI
+    from pfem2mpi.parallel import Route, records
+    x = np.arange(12.0).reshape(6, 2)
+    rec = records(a=np.arange(6), x=x)
+    for grouped in (False, True):
+        r = Route(MPI.COMM_SELF, np.zeros(6, dtype=np.int64), grouped=grouped)
+        assert r.scount.tolist() == r.rcount.tolist() == [6]
+        assert np.array_equal(r.send(x), x) and r.send(x) is not x
+        assert np.array_equal(r.send(rec), rec)
+        assert np.array_equal(r.send(x[:, 1]), [1.0, 3.0, 5.0, 7.0, 9.0, 11.0])
