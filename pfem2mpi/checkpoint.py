@@ -41,7 +41,10 @@ NAME = re.compile(r"ckpt_(\d+)\.h5$")
 # what a restart may change; every other key of the case must equal the checkpoint's
 MAY_CHANGE = {"name", "source", "mesh.max_cells", "initial.velocity", "initial.pressure",
               "time.end", "time.max_steps", "time.dt", "time.max_cfl",
-              "forces.average_from", "forces.smooth_time"}
+              "forces.average_from", "forces.smooth_time",
+              # the linear solvers of the same constant systems (less memory after a restart:
+              # solver.factorise = "never"); the results move by the solvers' tolerance
+              "solver.factorise", "solver.petsc_options"}
 MAY_CHANGE_SECTIONS = {"output", "checkpoint", "reference"}
 # and the value of each boundary (its velocity or pressure expressions), so that a run stopped
 # by a value that turned non-finite goes on from its last good step with the expression
@@ -257,7 +260,8 @@ def check_case(path, attrs, case):
         raise CheckpointError(f"checkpoint {path!r} was written for another case: " + "; ".join(diffs)
                               + " (only time.end, time.max_steps, time.dt, time.max_cfl, [output], "
                               "[checkpoint], forces.average_from/smooth_time, [initial], "
-                              "mesh.max_cells, [reference] and the boundaries' values may change)")
+                              "mesh.max_cells, [reference], solver.factorise, solver.petsc_options "
+                              "and the boundaries' values may change)")
 
 
 def check_mesh(path, attrs, mesh):

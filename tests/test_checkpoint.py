@@ -417,6 +417,16 @@ def test_a_checkpoint_without_the_newer_keys_takes_their_defaults():
     assert case_differences(old, new) == []
 
 
+def test_a_restart_may_change_the_linear_solvers():
+    from pfem2mpi.checkpoint import case_differences
+    from pfem2mpi.config import load_case
+    old = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"))
+    new = load_case(os.path.join(ROOT, "cases", "cavity_re100.toml"),
+                    ["solver.factorise='never'", 'solver.petsc_options={p_ksp_rtol = 1e-9}',
+                     "solver.theta_viscous=0.5"])
+    assert case_differences(old, new) == ["solver.theta_viscous: 1.0 in the checkpoint, 0.5 now"]
+
+
 def test_a_restart_may_change_boundary_values_not_boundary_kinds():
     """The lid's velocity expression may change at a restart (a value mended after it turned
     non-finite); a boundary turned from velocity to pressure, or a new boundary, may not."""
