@@ -207,8 +207,9 @@ def test_icofoam_settling_time_by_hand(monkeypatch):
 
 @pytest.mark.mpi
 def test_stage_memory_script_prints_every_stage(tmp_path):
-    """jobs/stage_memory.py on 2 ranks, a tiny DFG 2D-1 mesh, 2 steps: a row per stage and the
-    set-up, each rank's peak above its rise (the numbers themselves are measurements)."""
+    """jobs/stage_memory.py on 2 ranks, a tiny DFG 2D-1 mesh, 2 steps: a row per stage, the
+    set-up and the checkpoint's write, each rank's peak above its rise (the numbers themselves
+    are measurements)."""
     env = dict(os.environ, PYTHONPATH=ROOT, OMPI_ALLOW_RUN_AS_ROOT="1",
                OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_rmaps_base_oversubscribe="1")
     r = subprocess.run(["mpirun", "-n", "2", "--oversubscribe", sys.executable,
@@ -219,7 +220,7 @@ def test_stage_memory_script_prints_every_stage(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     rows = {l[:24].strip(): l[24:].split() for l in r.stdout.splitlines()[1:] if l.strip()}
     assert set(rows) == {"set-up (operators)", "acceleration", "streamlines", "projection",
-                         "viscous", "pressure", "correction", "reseed", "sort"}
+                         "viscous", "pressure", "correction", "reseed", "sort", "checkpoint write"}
     for name, cols in rows.items():         # "rise / peak" for each of the two ranks
         rise = [float(cols[0]), float(cols[3])]
         peak = [float(cols[2]), float(cols[5])]
