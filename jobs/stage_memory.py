@@ -68,7 +68,8 @@ def main():
     for name in STAGES:
         setattr(solver, name, measured(rec, name, getattr(solver, name)))
     P.reseed = measured(rec, "reseed", P.reseed)
-    P.Particles.sort = measured(rec, "sort", P.Particles.sort)
+    sort = P.Particles.sort
+    P.Particles.sort = measured(rec, "sort", sort)
     for _ in range(a.steps):
         solver.step(s)
     # and a checkpoint of the last state (written to a temporary folder, then removed)
@@ -76,6 +77,7 @@ def main():
     import tempfile
     from pfem2mpi import checkpoint as CK
     tmp = comm.bcast(tempfile.mkdtemp(prefix="stage_memory_") if comm.rank == 0 else None)
+    P.Particles.sort = sort     # the write sorts: a measured sort inside would reset its peak
     measured(rec, "checkpoint write", CK.write)(comm, tmp, mesh, solver, s, case, {}, 1)
     if comm.rank == 0:
         shutil.rmtree(tmp)

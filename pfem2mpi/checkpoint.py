@@ -96,14 +96,34 @@ def belongs_to(path, out_dir):
 
 
 # ----------------------------------------------------------------------------- writing
-def permute(a, order):
-    """a[:] = a[order] in place (rows), a column at a time: one column of scratch, not a copy."""
-    cols = a.reshape(len(a), -1)
-    tmp = np.empty(len(a), dtype=a.dtype)
-    for j in range(cols.shape[1]):
-        np.take(cols[:, j], order, out=tmp, mode="clip")     # (mode "raise" buffers out)
-        cols[:, j] = tmp
-    return a
+class ParticleBlocks:
+    """The particles of a checkpoint on their way to the file (collective): each field goes to
+    the rank of its cell's block and into the file's order (by cell, then id) one at a time,
+    without a copy of the particle set.  The particles are grouped by destination in place
+    (so that they are sent from their own arrays) and each received field is put in the
+    file's order in place; write sorts them back to the order a restarted run gives them.
+    (Records of all the fields and their copies stood 200 MB a rank above the step's
+    peak on the 260k-node 2D mesh, 180 MB on DFG 3D-1Z's shipped mesh.)"""
+
+    def __init__(self, comm, mesh, parts):
+        self.mesh, self.parts = mesh, parts
+        dest = block_rank(mesh.cell_gid[parts.cell], mesh.n_cells, comm.size)
+        by_dest = np.argsort(dest, kind="stable")
+        parts.keep(by_dest)
+        self.route = Route(comm, dest[by_dest], grouped=True)
+        del dest, by_dest
+        self.order = np.lexsort((self.received("pid"), self.received("cell")))
+        self.lo = comm.exscan(len(self.order)) or 0
+
+    def received(self, k):
+        """Field k of this rank's block of the file, as received (not yet in order)."""
+        pt = self.parts
+        return self.route.send(self.mesh.cell_gid[pt.cell] if k == "cell" else getattr(pt, k))
+
+    def field(self, k):
+        """Field k of this rank's block of the file, in the file's order."""
+        a = self.received(k)
+        return P.gather_rows(a, self.order, a)
 
 
 def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
@@ -112,51 +132,22 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     on with the same sums.  logs: rank 0's {boundary: ForceLog} and StepLog (as "steps"), whose
     rows go in /history.  hook(stage) is a test hook called between the parts of the write."""
     t0 = time.perf_counter()
-    N, Nc = mesh.n_nodes, mesh.n_cells
-    n = mesh.n_own_nodes
     final = os.path.join(directory(out_dir), f"ckpt_{s.step:08d}.h5")
     tmp = final + ".tmp"
     if comm.rank == 0:
         os.makedirs(directory(out_dir), exist_ok=True)
     comm.Barrier()
-
-    has_prev = s.V_prev is not None
-    Vp = s.V_prev[:n] if has_prev else np.zeros((n, mesh.dim))
-    Ap = s.A_prev[:n] if has_prev else np.zeros((n, mesh.dim))
-    has_pi_prev = s.Pi_prev is not None
-    Gp = s.Pi_prev[:n] if has_pi_prev else np.zeros((n, mesh.dim))
-    nodes = records(mid=mesh.node_mid[:n], V=s.V.own, p=s.p.own[:, 0], Vp=Vp, Ap=Ap, Gp=Gp)
-    nodes = exchange(comm, block_rank(nodes["mid"], N, comm.size), nodes)
-    lo, hi = block(N, comm.size, comm.rank)
-    nodes = nodes[np.argsort(nodes["mid"])]
-    check_all(comm, np.array_equal(nodes["mid"], np.arange(lo, hi)),
-              f"checkpoint: rank {comm.rank} did not receive its block of nodes")
-
-    # the particles go to the rank of their cell's block, in the file's order (by cell, then
-    # id), one field at a time and without a copy of the particle set: grouped by destination
-    # in place, sent from their own arrays, put in the file's order in place, then sorted back
-    # (below) to the order a restarted run gives them.  (Records of all fields and their copies
-    # stood 200 MB a rank above the step's peak on the 260k-node 2D mesh, 180 MB in 3D.)
-    pt = s.parts
-    dest = block_rank(mesh.cell_gid[pt.cell], Nc, comm.size)
-    pt.keep(np.argsort(dest, kind="stable"))
-    route = Route(comm, np.sort(dest), grouped=True)
-    del dest
-
-    def field(k):            # field k of this rank's block of the file, as received
-        return route.send(mesh.cell_gid[pt.cell] if k == "cell" else getattr(pt, k))
-    order = np.lexsort((field("pid"), field("cell")))
-    order = order.astype(np.int32) if len(order) < 2 ** 31 else order
-    plo = comm.exscan(len(order)) or 0
-
-    w = h5.Writer(comm, tmp)
+    lo, nodes = _node_records(comm, mesh, s)
+    w = None
     try:
+        prt = ParticleBlocks(comm, mesh, s.parts)
+        w = h5.Writer(comm, tmp)
         w.attrs(format=FORMAT, version=VERSION, step=s.step, time=s.t, dt=solver.dt,
-                seeded=s.seeded, outflow=s.outflow, deleted=s.deleted, has_prev=has_prev,
-                has_pi_prev=has_pi_prev,
-                fingerprint=mesh.fingerprint, n_nodes=N, n_cells=Nc, ranks=comm.size,
-                case_json=json.dumps(case, sort_keys=True), case_toml=to_toml(case),
-                written=time.strftime("%Y-%m-%d %H:%M:%S"))
+                seeded=s.seeded, outflow=s.outflow, deleted=s.deleted,
+                has_prev=s.V_prev is not None, has_pi_prev=s.Pi_prev is not None,
+                fingerprint=mesh.fingerprint, n_nodes=mesh.n_nodes, n_cells=mesh.n_cells,
+                ranks=comm.size, case_json=json.dumps(case, sort_keys=True),
+                case_toml=to_toml(case), written=time.strftime("%Y-%m-%d %H:%M:%S"))
         c = solver.counters
         w.attrs("counters", substeps=comm.allreduce(c.substeps), overruns=comm.allreduce(c.overruns),
                 empty_nodes=comm.allreduce(c.empty_nodes),
@@ -168,9 +159,9 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
         if hook:
             hook("nodes")
         for k in P.CHECKPOINT_FIELDS:
-            rows = permute(field(k), order)
-            w.block(f"particles/{k}", plo, rows)
-            sums[f"particles/{k}"] = h5.checksum(comm, rows, plo)
+            rows = prt.field(k)
+            w.block(f"particles/{k}", prt.lo, rows)
+            sums[f"particles/{k}"] = h5.checksum(comm, rows, prt.lo)
             del rows
         w.attrs("checksums", **{k: np.uint64(v) for k, v in sums.items()})
         names = comm.bcast(sorted(logs) if comm.rank == 0 else None, root=0)
@@ -180,8 +171,11 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
                 rows = np.zeros((0, len(logs[name].header)))
             w.root(f"history/{name}", rows)
     finally:
-        w.close()
-        pt.sort()
+        try:
+            if w is not None:
+                w.close()
+        finally:
+            s.parts.sort()        # ParticleBlocks regrouped them
     if comm.rank == 0:
         fd = os.open(tmp, os.O_RDONLY)
         os.fsync(fd)
@@ -193,6 +187,22 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
             os.remove(stale)
     comm.Barrier()
     return final, time.perf_counter() - t0
+
+
+def _node_records(comm, mesh, s):
+    """(lo, records): this rank's block [lo, hi) of the nodes in the file's (mesh) order, with
+    the fields of NODE_DATA (zeros for the previous-step fields a fresh state has not)."""
+    n, d = mesh.n_own_nodes, mesh.dim
+    Vp = s.V_prev[:n] if s.V_prev is not None else np.zeros((n, d))
+    Ap = s.A_prev[:n] if s.V_prev is not None else np.zeros((n, d))
+    Gp = s.Pi_prev[:n] if s.Pi_prev is not None else np.zeros((n, d))
+    nodes = records(mid=mesh.node_mid[:n], V=s.V.own, p=s.p.own[:, 0], Vp=Vp, Ap=Ap, Gp=Gp)
+    nodes = exchange(comm, block_rank(nodes["mid"], mesh.n_nodes, comm.size), nodes)
+    lo, hi = block(mesh.n_nodes, comm.size, comm.rank)
+    nodes = nodes[np.argsort(nodes["mid"])]
+    check_all(comm, np.array_equal(nodes["mid"], np.arange(lo, hi)),
+              f"checkpoint: rank {comm.rank} did not receive its block of nodes")
+    return lo, nodes
 
 
 # ----------------------------------------------------------------------------- reading
@@ -329,11 +339,23 @@ def read(comm, path, mesh, solver, attrs):
         prev.update()
         Pi_prev = prev.a.copy()
 
-    # particles: each straight to the rank that owns its cell, one field at a time (records of
-    # all the fields and their copies stood 120 MB a rank above a fresh run's peak on DFG 3D-1Z):
-    # the owners of the distinct cells of this rank's block of the file are looked up in the
-    # cells' directory (the rank of each cell's block)
-    nco = mesh.n_own_cells
+    parts = _particles_to_owners(comm, mesh, prt, path)
+    total = comm.allreduce(len(parts))
+    check_all(comm, total == Np, f"checkpoint {path!r}: {Np} particles stored but {total} placed")
+
+    s = State(V, p, parts, t=float(attrs["time"]), step=int(attrs["step"]), V_prev=V_prev,
+              A_prev=A_prev, Pi_prev=Pi_prev, seeded=int(attrs["seeded"]), outflow=int(attrs["outflow"]),
+              deleted=int(attrs["deleted"]))
+    return s, hist
+
+
+def _particles_to_owners(comm, mesh, prt, path):
+    """The Particles of this rank's cells from the file blocks prt ({field: rows}, emptied as
+    it goes), sorted by (local cell, id): each particle straight to the rank that owns its
+    cell, one field at a time (records of all the fields and their copies stood 120 MB a rank
+    above a fresh run's peak on DFG 3D-1Z), the owners of the distinct cells of this rank's
+    block looked up in the cells' directory (the rank of each cell's block)."""
+    nco, Nc = mesh.n_own_cells, mesh.n_cells
     mine = records(cell=mesh.cell_gid[:nco], rank=np.full(nco, comm.rank, dtype=np.int64))
     mine = exchange(comm, block_rank(mine["cell"], Nc, comm.size), mine)
     clo, chi = block(Nc, comm.size, comm.rank)
@@ -351,13 +373,7 @@ def read(comm, path, mesh, solver, attrs):
     for k in ("x", "v", "pid"):
         getattr(parts, k)[:] = got.pop(k)
     parts.sort()
-    total = comm.allreduce(len(parts))
-    check_all(comm, total == Np, f"checkpoint {path!r}: {Np} particles stored but {total} placed")
-
-    s = State(V, p, parts, t=float(attrs["time"]), step=int(attrs["step"]), V_prev=V_prev,
-              A_prev=A_prev, Pi_prev=Pi_prev, seeded=int(attrs["seeded"]), outflow=int(attrs["outflow"]),
-              deleted=int(attrs["deleted"]))
-    return s, hist
+    return parts
 
 
 def check_contents(comm, path, blocks, sums, lo, plo, n_cells):

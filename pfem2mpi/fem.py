@@ -461,17 +461,23 @@ def apply_options(options):
 SOLVER_KEYS = ("ksp_type", "pc_type", "pc_factor_mat_solver_type")
 
 
-def describe_solver(prefix, dim, rows, ranks, factorise="auto"):
+def describe_solver(prefix, dim, rows, ranks, factorise="auto", options=None):
     """The solver constant_solver gives a system of `rows` global rows on `ranks` ranks, in
-    words (`pfem2mpi check`; the options database as the run has it: apply_options)."""
+    words (`pfem2mpi check`): options, the case's solver.petsc_options, are read, not put in
+    PETSc's database (whose command-line options win over them, as in a run)."""
     opts = PETSc.Options()
-    given = [f"-{prefix}{k} {opts.getString(prefix + k)}" for k in SOLVER_KEYS
-             if opts.hasName(prefix + k)]
-    if given:
-        return "as the PETSc options give it (" + ", ".join(given) + ")"
+    case = {k.lstrip("-"): v for k, v in (options or {}).items()}
+
+    def given(k):
+        name = prefix + k
+        return opts.getString(name) if opts.hasName(name) else case.get(name)
+    chosen = [f"-{prefix}{k} {given(k)}" for k in SOLVER_KEYS if given(k) is not None]
+    if chosen:
+        return "as the PETSc options give it (" + ", ".join(chosen) + ")"
     if default_iterative(prefix, dim, rows, factorise):
         it = ITERATIVE[prefix]
-        return (f"CG + {it['pc_type'].upper()} (rtol {it['ksp_rtol']:g}), the preconditioner built "
+        rtol = float(given("ksp_rtol") if given("ksp_rtol") is not None else it["ksp_rtol"])
+        return (f"CG + {it['pc_type'].upper()} (rtol {rtol:g}), the preconditioner built "
                 "once" + (", the upper d x d blocks stored" if prefix == "vel_" else ""))
     if ranks > 1 and rows <= REDUNDANT_MAX_ROWS:
         return "Cholesky, factorised once, the whole factor on every rank"

@@ -123,17 +123,11 @@ class Particles:
                 raise IndexError(f"particle index out of range 0 .. {old - 1}")
             for k in FIELDS:
                 a = self._buf[k]
-                w = int(np.prod(a.shape[1:]))
-                src = a[:old].reshape(old, w)
                 if n > len(a):          # a longer set than the buffer holds: a new buffer
                     self._buf[k] = np.empty(self._shape(k, n), dtype=a.dtype)
-                dst = self._buf[k][:n].reshape(n, w)
-                out = np.empty(n, dtype=a.dtype)    # one contiguous scratch column
-                for j in range(w):
-                    _gather_column(src, j, order, out)
-                    dst[:, j] = out
+                gather_rows(a[:old], order, self._buf[k][:n])
                 setattr(self, k, self._buf[k][:n])     # (the old buffer goes now)
-                del src, a, dst, out
+                del a
 
     def extend(self, other):
         self._sync()
@@ -171,6 +165,19 @@ class Particles:
         if len(self) and self.cell.min() < 0:
             raise ValueError("sort: a particle without a cell (negative cell index)")
         self.keep(_cell_id_order(self.cell, self.pid, int(self.cell.max()) + 1 if len(self) else 0))
+
+
+def gather_rows(src, order, dst):
+    """dst[i] = src[order[i]] for the rows i < len(order), a column at a time through one
+    contiguous scratch column, not a copy of the array: dst may be src itself (a permutation in
+    place when order is one).  order: int64 indices, checked by the caller."""
+    w = int(np.prod(src.shape[1:], dtype=np.int64))
+    s2, d2 = src.reshape(len(src), w), dst.reshape(len(dst), w)
+    out = np.empty(len(order), dtype=src.dtype)
+    for j in range(w):
+        _gather_column(s2, j, order, out)
+        d2[:len(order), j] = out
+    return dst
 
 
 @njit(cache=True, fastmath=False)

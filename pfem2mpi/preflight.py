@@ -10,7 +10,7 @@ from mpi4py.MPI import COMM_SELF
 from .boundary import check_names, require_finite
 from .config import PATH_CFL, check_dimension
 from .expr import evaluate_at
-from .fem import apply_options, describe_solver
+from .fem import describe_solver
 from .mesh import cell_work, metis_partition, mesh_source, neighbours, read_gmsh
 from .simplex import cell_geometry
 
@@ -101,10 +101,10 @@ def describe(case, ranks, allow_geo=False):
                f"{pc['substep_courant']:g} h, at most {pc['max_substeps']} per step "
                f"(so paths up to {pc['substep_courant'] * pc['max_substeps']:.3g} cells per step)")
     sv = case["solver"]
-    apply_options(sv["petsc_options"])
+    how = [describe_solver(p, d, rows, ranks, sv["factorise"], sv["petsc_options"])
+           for p, rows in (("vel_", d * N), ("p_", N))]
     out.append(f"constant systems (solver.factorise = {sv['factorise']!r}): viscous, {d * N} rows: "
-               f"{describe_solver('vel_', d, d * N, ranks, sv['factorise'])}; pressure, {N} "
-               f"rows: {describe_solver('p_', d, N, ranks, sv['factorise'])}")
+               f"{how[0]}; pressure, {N} rows: {how[1]}")
     if ranks > 1:
         work = cell_work(gm, case)
         part = metis_partition(gm.cells, N, ranks, work)

@@ -115,6 +115,9 @@ def test_restart_across_rank_counts(reference, base, src, dst):
     with h5py.File(ckpt(reference[src], N)) as a, h5py.File(ckpt(d0, N)) as b:
         assert b.attrs["ranks"] == dst and a.attrs["ranks"] == src
         assert a["particles/pid"].shape[0] > 10000
+        # the file's order: by cell, then id (the same for every rank count)
+        cell, pid = a["particles/cell"][...], a["particles/pid"][...]
+        assert np.array_equal(np.lexsort((pid, cell)), np.arange(len(pid)))
         for k in ("particles/pid", "particles/cell", "particles/x", "particles/v",
                   "nodes/velocity", "nodes/pressure", "nodes/velocity_prev",
                   "nodes/acceleration_prev"):
@@ -444,14 +447,21 @@ def test_a_restart_may_change_boundary_values_not_boundary_kinds():
         "'(absent)' now"]
 
 
-def test_permute_puts_rows_in_order_in_place():
-    from pfem2mpi.checkpoint import permute
+def test_gather_rows_puts_rows_in_order_in_place():
+    """particles.gather_rows with dst = src: the checkpoint's permutation of a received field
+    into the file's order (2 and 3 columns, 1-D, and a rank with no particles)."""
+    from pfem2mpi.particles import gather_rows
     a = np.array([[1.0, 10.0], [2.0, 20.0], [3.0, 30.0]])
-    assert permute(a, np.array([2, 0, 1], dtype=np.int32)) is a
+    assert gather_rows(a, np.array([2, 0, 1]), a) is a
     assert a.tolist() == [[3.0, 30.0], [1.0, 10.0], [2.0, 20.0]]
+    c = np.arange(12.0).reshape(4, 3)
+    gather_rows(c, np.array([1, 3, 0, 2]), c)
+    assert c.tolist() == [[3, 4, 5], [9, 10, 11], [0, 1, 2], [6, 7, 8]]
     b = np.array([5, 6, 7, 8])
-    permute(b, np.array([3, 1, 2, 0]))
+    gather_rows(b, np.array([3, 1, 2, 0]), b)
     assert b.tolist() == [8, 6, 7, 5]
+    for empty in (np.zeros((0, 3)), np.zeros(0, dtype=np.int64)):
+        assert gather_rows(empty, np.zeros(0, dtype=np.int64), empty).shape == empty.shape
 
 
 def test_route_sends_rows_of_records_and_of_plain_arrays():

@@ -320,13 +320,20 @@ def test_check_command_describes_the_run(tmp_path, n):
 
 
 def test_check_command_names_the_solvers_of_factorise_never_and_given_options(tmp_path):
+    """`check` on 1 rank: with factorise = "never" both systems' CG (a given rtol shown); with
+    PETSc options for a system, those; a 1-rank direct solve is MUMPS's."""
     (tmp_path / "case.toml").write_text(CAVITY)
-    r = mpirun(1, ["check", str(tmp_path / "case.toml"), "--set", "solver.factorise='never'",
-                   "--set", 'solver.petsc_options={p_ksp_type = "gmres", p_pc_type = "sor"}'],
+    case = ["check", str(tmp_path / "case.toml")]
+    r = mpirun(1, case + ["--set", "solver.factorise='never'", "--set",
+                          "solver.petsc_options={vel_ksp_rtol = 1e-8}"], timeout=3 * BOUND)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert ("rows: CG + JACOBI (rtol 1e-08), the preconditioner built once, the upper d x d "
+            "blocks stored; pressure, ") in r.stdout, r.stdout
+    assert "rows: CG + GAMG (rtol 1e-10), the preconditioner built once\n" in r.stdout, r.stdout
+    r = mpirun(1, case + ["--set", 'solver.petsc_options={p_ksp_type = "gmres", p_pc_type = "sor"}'],
                timeout=3 * BOUND)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert ("rows: CG + JACOBI (rtol 1e-10), the preconditioner built once, the upper d x d "
-            "blocks stored; pressure, ") in r.stdout, r.stdout
+    assert "rows: Cholesky (MUMPS), factorised once; pressure, " in r.stdout, r.stdout
     assert "rows: as the PETSc options give it (-p_ksp_type gmres, -p_pc_type sor)" in r.stdout
 
 
