@@ -30,6 +30,7 @@ from . import h5
 from . import particles as P
 from .config import REQUIRED, SCHEMA, CaseError, to_toml
 from .parallel import Route, block, block_rank, check_all, exchange, fetch, on_root, records
+from .particle_file import ParticleBlocks
 
 FORMAT, VERSION = "pfem2mpi-checkpoint", 1
 # the nodal datasets and the fields of write's node records they hold
@@ -96,36 +97,6 @@ def belongs_to(path, out_dir):
 
 
 # ----------------------------------------------------------------------------- writing
-class ParticleBlocks:
-    """The particles of a checkpoint on their way to the file (collective): each field goes to
-    the rank of its cell's block and into the file's order (by cell, then id) one at a time,
-    without a copy of the particle set.  The particles are grouped by destination in place
-    (so that they are sent from their own arrays) and each received field is put in the
-    file's order in place; write sorts them back to the order a restarted run gives them.
-    (Records of all the fields and their copies stood 200 MB a rank above the step's
-    peak on the 260k-node 2D mesh, 180 MB on DFG 3D-1Z's shipped mesh.)"""
-
-    def __init__(self, comm, mesh, parts):
-        self.mesh, self.parts = mesh, parts
-        dest = block_rank(mesh.cell_gid[parts.cell], mesh.n_cells, comm.size)
-        by_dest = np.argsort(dest, kind="stable")
-        parts.keep(by_dest)
-        self.route = Route(comm, dest[by_dest], grouped=True)
-        del dest, by_dest
-        self.order = np.lexsort((self.received("pid"), self.received("cell")))
-        self.lo = comm.exscan(len(self.order)) or 0
-
-    def received(self, k):
-        """Field k of this rank's block of the file, as received (not yet in order)."""
-        pt = self.parts
-        return self.route.send(self.mesh.cell_gid[pt.cell] if k == "cell" else getattr(pt, k))
-
-    def field(self, k):
-        """Field k of this rank's block of the file, in the file's order."""
-        a = self.received(k)
-        return P.gather_rows(a, self.order, a)
-
-
 def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
     """Write the checkpoint of state s (collective); returns (path, seconds).  s.parts ends
     sorted by cell and id, the order a restarted run gives its particles, so that both runs go
@@ -175,7 +146,7 @@ def write(comm, out_dir, mesh, solver, s, case, logs, keep, hook=None):
             if w is not None:
                 w.close()
         finally:
-            s.parts.sort()        # ParticleBlocks regrouped them
+            s.parts.sort()        # the order a restart gives them (ParticleBlocks regroups)
     if comm.rank == 0:
         fd = os.open(tmp, os.O_RDONLY)
         os.fsync(fd)

@@ -21,6 +21,7 @@ from . import h5
 from .simplex import XDMF_TOPOLOGY
 from .io import write_atomic
 from .parallel import block, block_rank, exchange, ghost_vec, records, sum_ghosts
+from .particle_file import ParticleBlocks
 
 
 def _node_block(comm, mesh, values):
@@ -156,26 +157,34 @@ class FieldSeries:
             w.close()
         self.entries.append((s.step, s.t, 0))
         if self.particles:
-            pt = s.parts
-            x3, v3 = np.zeros((len(pt), 3)), np.zeros((len(pt), 3))
-            x3[:, :d], v3[:, :d] = pt.x, pt.v
-            r = records(cell=mesh.cell_gid[pt.cell], pid=pt.pid, x=x3, v=v3)
-            r = exchange(comm, block_rank(r["cell"], mesh.n_cells, comm.size), r)
-            r = r[np.lexsort((r["pid"], r["cell"]))]
-            plo = comm.exscan(len(r)) or 0
-            n = comm.allreduce(len(r))
+            self.pentries.append((s.step, s.t, self._write_particles(g, s)))
+        self._write_xdmf()
+
+    def _write_particles(self, g, s):
+        """Group g of the particle series: x, v (3 components) and id in the file's order
+        (particle_file); the particles keep their order (the run goes on with the same sums).
+        Returns the number of particles."""
+        comm, d = self.comm, self.mesh.dim
+        blocks = ParticleBlocks(comm, self.mesh, s.parts, keep=True)
+        try:
             w = h5.Writer(comm, self.ppath, mode="a")
             try:
                 if g in w.names("/"):
                     w.delete(g)
-                w.attrs(g, time=s.t, step=s.step, count=n)
-                w.block(f"{g}/x", plo, r["x"])
-                w.block(f"{g}/v", plo, r["v"])
-                w.block(f"{g}/id", plo, r["pid"])
+                w.attrs(g, time=s.t, step=s.step, count=blocks.n)
+                for k, name in (("x", "x"), ("v", "v"), ("pid", "id")):
+                    a = blocks.field(k)
+                    if k != "pid":          # XDMF's vectors have 3 components
+                        a3 = np.zeros((len(a), 3))
+                        a3[:, :d] = a
+                        a = a3
+                    w.block(f"{g}/{name}", blocks.lo, a)
+                    del a
             finally:
                 w.close()
-            self.pentries.append((s.step, s.t, n))
-        self._write_xdmf()
+        finally:
+            blocks.undo()
+        return blocks.n
 
     def _write_xdmf(self):
         if self.comm.rank != 0:
