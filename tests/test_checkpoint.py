@@ -21,7 +21,7 @@ import pytest
 
 from pfem2mpi.io import read_fields, read_forces
 
-from conftest import ROOT, mpirun
+from conftest import ROOT, local_meshes, mpirun
 
 CASE = os.path.join(ROOT, "cases", "dfg_2d2.toml")
 COARSE = ["--set", "mesh.params.size=0.04", "--set", "mesh.params.cylinder_size=0.01",
@@ -477,3 +477,27 @@ def test_route_sends_rows_of_records_and_of_plain_arrays():
         assert np.array_equal(r.send(x), x) and r.send(x) is not x
         assert np.array_equal(r.send(rec), rec)
         assert np.array_equal(r.send(x[:, 1]), [1.0, 3.0, 5.0, 7.0, 9.0, 11.0])
+
+
+def test_particle_blocks_give_the_file_order_and_undo_restores_the_particles(cavity_gm):
+    """particle_file.ParticleBlocks on one rank: every field in the order by (cell id, particle
+    id), and undo() puts the particles back bit for bit in the order they had."""
+    from mpi4py import MPI
+    from pfem2mpi import particles as P
+    from pfem2mpi.particle_file import ParticleBlocks
+    m = local_meshes(cavity_gm, 1)[0]
+    parts = P.initial_particles(m, 2, np.zeros((len(m.points), 2)))
+    rng = np.random.default_rng(3)
+    parts.keep(rng.permutation(len(parts)))           # an order that is not the file's
+    parts.v[:] = rng.normal(size=parts.v.shape)
+    before = {k: getattr(parts, k).copy() for k in P.FIELDS}
+    blocks = ParticleBlocks(MPI.COMM_SELF, m, parts, keep=True)
+    want = np.lexsort((before["pid"], m.cell_gid[before["cell"]]))
+    assert blocks.lo == 0 and blocks.n == len(want) > 100
+    assert np.array_equal(blocks.field("pid"), before["pid"][want])
+    assert np.array_equal(blocks.field("cell"), m.cell_gid[before["cell"]][want])
+    assert np.array_equal(blocks.field("x"), before["x"][want])
+    assert np.array_equal(blocks.field("v"), before["v"][want])
+    blocks.undo()
+    for k in P.FIELDS:
+        assert np.array_equal(getattr(parts, k), before[k]), k
