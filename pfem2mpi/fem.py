@@ -400,6 +400,11 @@ def _unit_diagonal_blocks(n_own, bs, gid, frow, ptr, idx, data):
 REDUNDANT_MAX_ROWS = 100_000
 
 
+def redundant(ranks, rows, redundant_max_rows=REDUNDANT_MAX_ROWS):
+    """Whether direct_solver's default gives every rank the whole factor (PCREDUNDANT)."""
+    return ranks > 1 and rows <= redundant_max_rows
+
+
 def direct_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
     """A KSP that factorises the symmetric positive definite A once, by Cholesky (the two
     constant systems are SPD by construction: symmetric element matrices, Dirichlet rows and
@@ -423,7 +428,7 @@ def direct_solver(comm, A, prefix, redundant_max_rows=REDUNDANT_MAX_ROWS):
     pc = ksp.getPC()
     opts = PETSc.Options()
     chosen = opts.hasName(prefix + "pc_type") or opts.hasName(prefix + "pc_factor_mat_solver_type")
-    if comm.size > 1 and A.getSize()[0] <= redundant_max_rows and not chosen:
+    if redundant(comm.size, A.getSize()[0], redundant_max_rows) and not chosen:
         pc.setType("redundant")
         for key, value in (("redundant_pc_type", "cholesky"),
                            ("redundant_pc_factor_mat_ordering_type", "nd")):
@@ -479,7 +484,7 @@ def describe_solver(prefix, dim, rows, ranks, factorise="auto", options=None):
         rtol = float(given("ksp_rtol") if given("ksp_rtol") is not None else it["ksp_rtol"])
         return (f"CG + {it['pc_type'].upper()} (rtol {rtol:g}), the preconditioner built "
                 "once" + (", the upper d x d blocks stored" if prefix == "vel_" else ""))
-    if ranks > 1 and rows <= REDUNDANT_MAX_ROWS:
+    if redundant(ranks, rows):
         return "Cholesky, factorised once, the whole factor on every rank"
     return "Cholesky (MUMPS), factorised once" + (", distributed over the ranks" if ranks > 1 else "")
 

@@ -12,17 +12,17 @@ class ParticleBlocks:
     cell's block and into the file's order one at a time, without a copy of the particle set.
     The particles are grouped by destination in place (so that they are sent from their own
     arrays) and each received field is put in the file's order in place; the caller puts the
-    particles back: undo() (keep=True) restores their order exactly, or Particles.sort.
+    particles back: undo() (undoable=True) restores their order exactly, or Particles.sort.
     (Records of all the fields and their copies stood 200 MB a rank above the step's peak on
     the 260k-node 2D mesh, 180 MB on DFG 3D-1Z's shipped mesh.)"""
 
-    def __init__(self, comm, mesh, parts, keep=False):
+    def __init__(self, comm, mesh, parts, undoable=False):
         self.mesh, self.parts = mesh, parts
         dest = block_rank(mesh.cell_gid[parts.cell], mesh.n_cells, comm.size)
         by_dest = np.argsort(dest, kind="stable")
         parts.keep(by_dest)
         self.route = Route(comm, dest[by_dest], grouped=True)
-        self.by_dest = by_dest if keep else None
+        self.by_dest = by_dest if undoable else None
         del dest
         self.order = np.lexsort((self.received("pid"), self.received("cell")))
         self.lo = comm.exscan(len(self.order)) or 0      # this rank's first row in the file
@@ -39,5 +39,5 @@ class ParticleBlocks:
         return P.gather_rows(a, self.order, a)
 
     def undo(self):
-        """The particles back in the order they had (keep=True)."""
+        """The particles back in the order they had (undoable=True)."""
         self.parts.keep(np.argsort(self.by_dest))

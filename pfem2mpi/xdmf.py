@@ -165,7 +165,7 @@ class FieldSeries:
         (particle_file); the particles keep their order (the run goes on with the same sums).
         Returns the number of particles."""
         comm, d = self.comm, self.mesh.dim
-        blocks = ParticleBlocks(comm, self.mesh, s.parts, keep=True)
+        blocks = ParticleBlocks(comm, self.mesh, s.parts, undoable=True)
         try:
             w = h5.Writer(comm, self.ppath, mode="a")
             try:

@@ -491,7 +491,7 @@ def test_particle_blocks_give_the_file_order_and_undo_restores_the_particles(cav
     parts.keep(rng.permutation(len(parts)))           # an order that is not the file's
     parts.v[:] = rng.normal(size=parts.v.shape)
     before = {k: getattr(parts, k).copy() for k in P.FIELDS}
-    blocks = ParticleBlocks(MPI.COMM_SELF, m, parts, keep=True)
+    blocks = ParticleBlocks(MPI.COMM_SELF, m, parts, undoable=True)
     want = np.lexsort((before["pid"], m.cell_gid[before["cell"]]))
     assert blocks.lo == 0 and blocks.n == len(want) > 100
     assert np.array_equal(blocks.field("pid"), before["pid"][want])
@@ -501,3 +501,55 @@ def test_particle_blocks_give_the_file_order_and_undo_restores_the_particles(cav
     blocks.undo()
     for k in P.FIELDS:
         assert np.array_equal(getattr(parts, k), before[k]), k
+
+
+BLOCKS_CHECK = """
+import numpy as np
+from types import SimpleNamespace
+from mpi4py import MPI
+from pfem2mpi import particles as P
+from pfem2mpi.parallel import block
+from pfem2mpi.particle_file import ParticleBlocks
+comm = MPI.COMM_WORLD
+Nc, n = 30, 200
+rng = np.random.default_rng(7)
+gcell = rng.integers(0, 20, n)              # no particle in the last rank's block of cells
+gpid, gx, gv = rng.permutation(n) + 5, rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+cuts = [0, 120, 200, 200]                   # ... and none on the last rank either
+mine = slice(cuts[comm.rank], cuts[comm.rank + 1])
+cell_gid = np.roll(np.arange(Nc), 7 * comm.rank)          # each rank numbers the cells its way
+local = np.argsort(cell_gid)[gcell[mine]]
+parts = P.Particles(len(local), dim=2, x=gx[mine], v=gv[mine], pid=gpid[mine],
+                    cell=local.astype(np.int32))
+before = {k: getattr(parts, k).copy() for k in P.FIELDS}
+blocks = ParticleBlocks(comm, SimpleNamespace(cell_gid=cell_gid, n_cells=Nc), parts, undoable=True)
+got = {k: blocks.field(k) for k in P.CHECKPOINT_FIELDS}
+lo, hi = block(Nc, comm.size, comm.rank)
+inside = bool(((got["cell"] >= lo) & (got["cell"] < hi)).all())
+every = comm.gather((blocks.lo, got, inside), root=0)
+blocks.undo()
+same = all(np.array_equal(getattr(parts, k), before[k]) for k in P.FIELDS)
+same = comm.allreduce(same, op=MPI.LAND)
+if comm.rank == 0:
+    every.sort(key=lambda e: e[0])
+    cat = {k: np.concatenate([e[1][k] for e in every]) for k in P.CHECKPOINT_FIELDS}
+    want = np.lexsort((gpid, gcell))
+    ok = (np.array_equal(cat["cell"], gcell[want]) and np.array_equal(cat["pid"], gpid[want])
+          and np.array_equal(cat["x"], gx[want]) and np.array_equal(cat["v"], gv[want]))
+    print(f"rows {[len(e[1]['pid']) for e in every]} file order {ok} blocks {all(e[2] for e in every)} "
+          f"undone {same} n {blocks.n}")
+"""
+
+
+@pytest.mark.mpi
+def test_particle_blocks_on_3_ranks_with_an_empty_one(tmp_path):
+    """ParticleBlocks on 3 ranks, the last holding no particle and receiving none (its block of
+    cells is empty): the blocks, read in rank order, are the whole set in the file's order,
+    every rank's rows lie in its block of cells, and undo() restores every rank's particles."""
+    script = tmp_path / "blocks.py"
+    script.write_text(BLOCKS_CHECK)
+    r = mpirun(3, [], script=script, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "rows [" in r.stdout and "file order True blocks True undone True n 200" in r.stdout, r.stdout
+    rows = [int(x) for x in r.stdout.split("rows [")[1].split("]")[0].split(",")]
+    assert len(rows) == 3 and rows[2] == 0 and sum(rows) == 200 and min(rows[:2]) > 0, rows

@@ -230,3 +230,11 @@ def test_factorise_never_solves_both_systems_by_cg_and_agrees_with_the_factors(t
             a, b = np.array(ref[k]), np.array(f[k])
             assert len(a) == len(b) == 10
             assert np.abs(a - b).max() <= 1e-8 * scale, (name, k)
+    # a run short of memory goes on from a factorised run's checkpoint with factorise = never
+    ck = tmp_path / "direct" / "checkpoints" / "ckpt_00000010.h5"
+    r = mpirun(2, [case, "--out", str(tmp_path / "on"), "--restart", str(ck)] + COARSE[:6]
+               + ["--quiet", "--set", "time.dt=0.01", "--steps", "2", "--set",
+                  "solver.factorise='never'"], env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((tmp_path / "on" / "summary.json").read_text())
+    assert s["steps"] == 12 and s["solvers"]["vel_"]["matrix"] == "mpisbaij"
